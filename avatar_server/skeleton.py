@@ -1,0 +1,345 @@
+"""The immutable H-Anim skeleton built from body dimensions, and forward kinematics.
+
+Frames: the avatar frame is right-handed, Y up, +Z forward (the figure faces +Z),
++X the figure's left, metres. In the rest pose every joint rotation is identity
+and every joint frame is parallel to the avatar frame (H-Anim default pose:
+standing, arms straight down, palms facing the thighs). The rest pose stands
+with the soles on y = 0.
+
+A pose is a root position (..., 3) in metres plus local joint rotations
+(..., J, 4) as (w, x, y, z) quaternions or (..., J, 3, 3) matrices; the root's
+local rotation is its world rotation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from functools import cached_property
+
+import numpy as np
+
+from .joints import joint_table
+from .transforms import matrix_from_quat
+
+DEFAULT_HEIGHT_M = 1.7504
+"""Skull-tip height of the H-Anim default figure."""
+
+_DEFAULT_HEAD_TOP_ABOVE_SKULLBASE_M = DEFAULT_HEIGHT_M - 1.6209
+
+
+OFFSET_DIMENSIONS = frozenset({"neck_forward", "head_forward", "shoulder_forward"})
+
+
+@dataclass(frozen=True)
+class BodyDimensions:
+    """A user's body measurements in metres; None means "from the proportions".
+
+    height: floor to top of the skull, standing.
+    upper_arm: shoulder joint to elbow. forearm: elbow to wrist.
+    hand: wrist to the last middle-finger joint (distal interphalangeal).
+    thigh: hip joint to knee. shank: knee to ankle. foot: ankle to the ball of the
+    foot (metatarsophalangeal joint). ankle_height: ankle above the sole.
+    shoulder_width: between the shoulder joint centres. shoulder_drop: how far the
+    shoulder joints sit below the base of the neck (vc7). hip_width: between the hip
+    joint centres. pelvis_to_neck: hip-joint midpoint to the base of the neck
+    (vc7). neck: vc7 to the skull base. head: skull base to the top of the skull.
+
+    Posture offsets (may be negative), forward = +Z in the standing rest pose:
+    neck_forward: vc7 ahead of the hip-joint midpoint. head_forward: skull base
+    ahead of vc7. shoulder_forward: shoulder joints ahead of vc7.
+    """
+
+    height: float | None = None
+    upper_arm: float | None = None
+    forearm: float | None = None
+    hand: float | None = None
+    thigh: float | None = None
+    shank: float | None = None
+    foot: float | None = None
+    ankle_height: float | None = None
+    shoulder_width: float | None = None
+    shoulder_drop: float | None = None
+    hip_width: float | None = None
+    pelvis_to_neck: float | None = None
+    neck: float | None = None
+    head: float | None = None
+    neck_forward: float | None = None
+    head_forward: float | None = None
+    shoulder_forward: float | None = None
+
+    def to_dict(self) -> dict[str, float]:
+        """The dimensions that are set, by name (metres)."""
+        return {k: float(v) for k, v in asdict(self).items() if v is not None}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "BodyDimensions":
+        """Inverse of :meth:`to_dict`; unknown keys or non-positive lengths raise ValueError."""
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(
+                f"unknown body dimension(s) {sorted(unknown)}; expected some of {sorted(known)}"
+            )
+        out = {}
+        for k, v in data.items():
+            if v is None:
+                continue
+            v = float(v)
+            if k in OFFSET_DIMENSIONS:
+                if not np.isfinite(v) or abs(v) > 0.3:
+                    raise ValueError(f"body posture offset {k!r} = {v!r} m is not within ±0.3 m")
+            elif not np.isfinite(v) or v <= 0 or v > 3.0:
+                raise ValueError(f"body dimension {k!r} = {v!r} m is not a plausible length")
+            out[k] = v
+        return cls(**out)
+
+
+@dataclass(frozen=True, eq=False)
+class Skeleton:
+    """A flat, immutable joint hierarchy with parents before children.
+
+    names: H-Anim joint names. parents: (J,) int, -1 for the root.
+    offsets_m: (J, 3) rest offset of each joint from its parent, in the parent's
+    frame (the root's is its rest position in the avatar frame).
+    head_top_m: (3,) the top of the skull relative to skullbase, in its frame.
+    dims: the body dimensions, every field filled in with the value this skeleton has.
+    """
+
+    names: tuple[str, ...]
+    parents: np.ndarray
+    offsets_m: np.ndarray
+    head_top_m: np.ndarray
+    dims: BodyDimensions
+
+    def __post_init__(self) -> None:
+        for arr in (self.parents, self.offsets_m, self.head_top_m):
+            arr.setflags(write=False)
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.names)
+
+    @cached_property
+    def _index(self) -> dict[str, int]:
+        return {n: i for i, n in enumerate(self.names)}
+
+    def index(self, name: str) -> int:
+        """Index of a joint by its H-Anim name."""
+        try:
+            return self._index[name]
+        except KeyError:
+            raise KeyError(f"no joint named {name!r} in this skeleton") from None
+
+    def indices(self, *names: str) -> np.ndarray:
+        return np.array([self.index(n) for n in names], dtype=np.int64)
+
+    @cached_property
+    def rest_positions_m(self) -> np.ndarray:
+        """(J, 3) joint positions in the rest pose, avatar frame."""
+        pos = np.zeros((self.n_joints, 3))
+        for j, p in enumerate(self.parents):
+            pos[j] = self.offsets_m[j] if p < 0 else pos[p] + self.offsets_m[j]
+        pos.setflags(write=False)
+        return pos
+
+    @cached_property
+    def levels(self) -> tuple[np.ndarray, ...]:
+        """Joint indices grouped by depth in the tree (root first), for batched FK."""
+        depth = np.zeros(self.n_joints, dtype=np.int64)
+        for j, p in enumerate(self.parents):
+            depth[j] = 0 if p < 0 else depth[p] + 1
+        return tuple(np.flatnonzero(depth == d) for d in range(depth.max() + 1))
+
+    def descendants(self, joint: int) -> np.ndarray:
+        """Indices of every joint below ``joint`` (not including it)."""
+        inside = np.zeros(self.n_joints, dtype=bool)
+        inside[joint] = True
+        for j, p in enumerate(self.parents):
+            if p >= 0 and inside[p]:
+                inside[j] = True
+        inside[joint] = False
+        return np.flatnonzero(inside)
+
+    def with_offsets(self, offsets_m: np.ndarray) -> "Skeleton":
+        return replace(self, offsets_m=np.array(offsets_m, dtype=float))
+
+
+def forward_kinematics(
+    skeleton: Skeleton, local_rot: np.ndarray, root_pos_m: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """World joint frames from a pose.
+
+    local_rot: (..., J, 3, 3) rotation matrices or (..., J, 4) quaternions (w, x, y, z).
+    root_pos_m: (..., 3) world position of the root joint.
+    Returns (world_rot (..., J, 3, 3), world_pos_m (..., J, 3)).
+    """
+    local_rot = np.asarray(local_rot, dtype=float)
+    if local_rot.shape[-1] == 4:
+        local_rot = matrix_from_quat(local_rot)
+    batch = local_rot.shape[:-3]
+    world_rot = np.empty(batch + (skeleton.n_joints, 3, 3))
+    world_pos = np.empty(batch + (skeleton.n_joints, 3))
+    offsets = skeleton.offsets_m
+    parents = skeleton.parents
+    levels = skeleton.levels
+    root = levels[0]
+    world_rot[..., root, :, :] = local_rot[..., root, :, :]
+    world_pos[..., root, :] = np.asarray(root_pos_m, dtype=float)[..., None, :]
+    for idx in levels[1:]:
+        par = parents[idx]
+        prot = world_rot[..., par, :, :]
+        world_rot[..., idx, :, :] = prot @ local_rot[..., idx, :, :]
+        world_pos[..., idx, :] = world_pos[..., par, :] + np.einsum(
+            "...ij,...j->...i", prot, offsets[idx]
+        )
+    return world_rot, world_pos
+
+
+# --- building a skeleton from body dimensions --------------------------------
+
+
+def _scale_offset_to(offsets: np.ndarray, j: int, length: float) -> None:
+    n = np.linalg.norm(offsets[j])
+    offsets[j] *= length / n
+
+
+def build_skeleton(dims: BodyDimensions | None = None) -> Skeleton:
+    """The 87-joint H-Anim skeleton for a body.
+
+    The H-Anim default figure (1.7504 m) is scaled to ``dims.height`` and then
+    each given segment length replaces the scaled one; left and right are
+    symmetric. The rest pose is placed so the soles touch y = 0.
+    """
+    dims = dims or BodyDimensions()
+    table = joint_table()
+    names, parents = table.names, table.parents
+    ix = {n: i for i, n in enumerate(names)}
+    scale = (dims.height / DEFAULT_HEIGHT_M) if dims.height else 1.0
+    centres = table.default_centres_m * scale
+    offsets = centres.copy()
+    offsets[1:] = centres[1:] - centres[parents[1:]]
+    head_len = _DEFAULT_HEAD_TOP_ABOVE_SKULLBASE_M * scale
+
+    def rest() -> np.ndarray:
+        pos = np.zeros_like(offsets)
+        for j, p in enumerate(parents):
+            pos[j] = offsets[j] if p < 0 else pos[p] + offsets[j]
+        return pos
+
+    def scale_subtree(joint: str, factor: float | np.ndarray) -> None:
+        j = ix[joint]
+        inside = np.zeros(len(names), dtype=bool)
+        inside[j] = True
+        for k, p in enumerate(parents):
+            if p >= 0 and inside[p]:
+                inside[k] = True
+        inside[j] = False
+        offsets[inside] *= factor
+
+    for side in "lr":
+        if dims.upper_arm:
+            _scale_offset_to(offsets, ix[f"{side}_elbow"], dims.upper_arm)
+        if dims.forearm:
+            _scale_offset_to(offsets, ix[f"{side}_radiocarpal"], dims.forearm)
+        if dims.hand:
+            pos = rest()
+            cur = np.linalg.norm(
+                pos[ix[f"{side}_carpal_distal_interphalangeal_3"]] - pos[ix[f"{side}_radiocarpal"]]
+            )
+            scale_subtree(f"{side}_radiocarpal", dims.hand / cur)
+        if dims.thigh:
+            _scale_offset_to(offsets, ix[f"{side}_knee"], dims.thigh)
+        if dims.shank:
+            _scale_offset_to(offsets, ix[f"{side}_talocrural"], dims.shank)
+        if dims.foot or dims.ankle_height:
+            pos = rest()
+            v = pos[ix[f"{side}_metatarsophalangeal"]] - pos[ix[f"{side}_talocrural"]]
+            length = dims.foot or float(np.linalg.norm(v))
+            ah = dims.ankle_height or (-v[1] * length / np.linalg.norm(v))
+            ah = min(ah, 0.95 * length)
+            horiz = np.hypot(v[0], v[2])
+            factor = np.array([np.sqrt(length**2 - ah**2) / horiz, ah / max(-v[1], 1e-6), 0.0])
+            factor[2] = factor[0]
+            scale_subtree(f"{side}_talocrural", factor)
+
+    if dims.pelvis_to_neck:
+        pos = rest()
+        hipmid = 0.5 * (pos[ix["l_hip"]] + pos[ix["r_hip"]])
+        k = dims.pelvis_to_neck / np.linalg.norm(pos[ix["vc7"]] - hipmid)
+        spine = ["vl4", "vl3", "vl2", "vl1"] + [f"vt{i}" for i in range(12, 0, -1)] + ["vc7"]
+        for n in spine:
+            offsets[ix[n]] *= k
+        root = pos[ix["humanoid_root"]]
+        offsets[ix["vl5"]] = (hipmid - root) + k * (pos[ix["vl5"]] - hipmid)
+    if dims.neck:
+        pos = rest()
+        k = dims.neck / np.linalg.norm(pos[ix["skullbase"]] - pos[ix["vc7"]])
+        for n in ["vc6", "vc5", "vc4", "vc3", "vc2", "vc1", "skullbase"]:
+            offsets[ix[n]] *= k
+    spine_up = ["vl5", "vl4", "vl3", "vl2", "vl1"] + [f"vt{i}" for i in range(12, 0, -1)] + ["vc7"]
+    if dims.neck_forward is not None:
+        pos = rest()
+        hipmid = 0.5 * (pos[ix["l_hip"]] + pos[ix["r_hip"]])
+        delta = dims.neck_forward - (pos[ix["vc7"], 2] - hipmid[2])
+        for n in spine_up:
+            offsets[ix[n], 2] += delta / len(spine_up)
+    if dims.head_forward is not None:
+        pos = rest()
+        delta = dims.head_forward - (pos[ix["skullbase"], 2] - pos[ix["vc7"], 2])
+        neck_up = ["vc6", "vc5", "vc4", "vc3", "vc2", "vc1", "skullbase"]
+        for n in neck_up:
+            offsets[ix[n], 2] += delta / len(neck_up)
+    if dims.shoulder_forward is not None:
+        pos = rest()
+        for side in "lr":
+            delta = (pos[ix["vc7"], 2] + dims.shoulder_forward) - pos[ix[f"{side}_shoulder"], 2]
+            offsets[ix[f"{side}_shoulder"], 2] += delta
+    if dims.shoulder_width:
+        pos = rest()
+        for side, sign in (("l", 1.0), ("r", -1.0)):
+            delta = sign * dims.shoulder_width / 2 - pos[ix[f"{side}_shoulder"], 0]
+            offsets[ix[f"{side}_shoulder"], 0] += delta
+    if dims.shoulder_drop:
+        pos = rest()
+        for side in "lr":
+            delta = (pos[ix["vc7"], 1] - dims.shoulder_drop) - pos[ix[f"{side}_shoulder"], 1]
+            offsets[ix[f"{side}_shoulder"], 1] += delta
+    if dims.hip_width:
+        pos = rest()
+        for side, sign in (("l", 1.0), ("r", -1.0)):
+            delta = sign * dims.hip_width / 2 - pos[ix[f"{side}_hip"], 0]
+            offsets[ix[f"{side}_hip"], 0] += delta
+    if dims.head:
+        head_len = dims.head
+
+    # Soles on the floor: the lower of the ball-of-foot and the subtalar points at y = 0.
+    pos = rest()
+    feet = [ix[f"{s}_{n}"] for s in "lr" for n in ("metatarsophalangeal", "tarsometatarsal")]
+    offsets[0, 1] -= pos[feet, 1].min()
+    pos = rest()
+    head_top = np.array([0.0, head_len, 0.0])
+
+    def dist(a: str, b: str) -> float:
+        return float(np.linalg.norm(pos[ix[a]] - pos[ix[b]]))
+
+    hipmid = 0.5 * (pos[ix["l_hip"]] + pos[ix["r_hip"]])
+    resolved = BodyDimensions(
+        height=float(pos[ix["skullbase"], 1] + head_len),
+        upper_arm=dist("l_shoulder", "l_elbow"),
+        forearm=dist("l_elbow", "l_radiocarpal"),
+        hand=dist("l_radiocarpal", "l_carpal_distal_interphalangeal_3"),
+        thigh=dist("l_hip", "l_knee"),
+        shank=dist("l_knee", "l_talocrural"),
+        foot=dist("l_talocrural", "l_metatarsophalangeal"),
+        ankle_height=float(pos[ix["l_talocrural"], 1] - pos[ix["l_metatarsophalangeal"], 1]),
+        shoulder_width=dist("l_shoulder", "r_shoulder"),
+        shoulder_drop=float(pos[ix["vc7"], 1] - pos[ix["l_shoulder"], 1]),
+        hip_width=dist("l_hip", "r_hip"),
+        pelvis_to_neck=float(np.linalg.norm(pos[ix["vc7"]] - hipmid)),
+        neck=dist("vc7", "skullbase"),
+        head=float(head_len),
+        neck_forward=float(pos[ix["vc7"], 2] - hipmid[2]),
+        head_forward=float(pos[ix["skullbase"], 2] - pos[ix["vc7"], 2]),
+        shoulder_forward=float(pos[ix["l_shoulder"], 2] - pos[ix["vc7"], 2]),
+    )
+    return Skeleton(names, parents.copy(), offsets, head_top, resolved)

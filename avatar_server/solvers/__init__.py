@@ -1,0 +1,25 @@
+"""Analytic full-body solvers. ``make_solver(name, ...)`` builds one by name."""
+
+from __future__ import annotations
+
+from ..calibration import Mount
+from ..errors import UsageError
+from ..sensors import Role
+from ..skeleton import Skeleton
+from .paper import PaperSolver
+from .pose import KneelStyle, Pose, Posture
+
+SOLVERS = {"paper": PaperSolver}
+DEFAULT_SOLVER = "paper"
+
+
+def make_solver(name: str, skeleton: Skeleton, mounts: dict[Role, Mount], floor_y_m: float = 0.0):
+    """A solver by name ("paper", ...) for one skeleton, its sensor mounts and floor height (m)."""
+    try:
+        cls = SOLVERS[name]
+    except KeyError:
+        raise UsageError(f"unknown solver {name!r}; choose one of {', '.join(sorted(SOLVERS))}") from None
+    return cls(skeleton, mounts, floor_y_m)
+
+
+__all__ = ["DEFAULT_SOLVER", "SOLVERS", "KneelStyle", "Pose", "Posture", "make_solver"]

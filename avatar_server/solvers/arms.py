@@ -1,0 +1,135 @@
+"""The paper's arm solver: two-bone analytic IK with azimuth and elevation.
+
+Steps (docs/solvers.md, "Hands and arms"), in the frame of the shoulder joint's
+parent (the acromioclavicular joint, parallel to the torso at rest):
+1. w = shoulder-to-wrist-target vector, D = |w|.
+2. Elbow flexion from the law of cosines (exact for the skeleton's slightly
+   non-collinear rest bones; the paper's formula when they are collinear).
+3. The compensating shoulder rotation brings the wrist back onto the rest
+   shoulder-wrist axis, so the bend only shortens the arm.
+4. A rotation about that axis (the paper: a constant 45 degrees) swings the
+   elbow out away from the body.
+5. Elevation and azimuth, in the paper's shoulder frame (x forward, y to the
+   figure's right, z down the limb): elevation = atan2(wx, wz) about y,
+   azimuth = atan2(-wy, sqrt(wx^2 + wz^2)), R = Ry(elevation) Rx(azimuth).
+6. The wrist joint takes the rotation that gives the hand the sensor's
+   orientation exactly: world_hand = world_forearm @ wrist_local.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from ..skeleton import Skeleton
+from ..transforms import axis_rotation, matrix_from_rotvec, normalize, rotation_between
+from .chains import bone_end, hinge, hinge_angle_for_reach
+
+ELBOW_SIGN = -1.0  # elbow flexion is a negative rotation about +X (forearm swings to +Z)
+PAPER_SWIVEL_RAD = np.radians(45.0)
+
+
+@dataclass(frozen=True)
+class ArmGeometry:
+    """Rest geometry of one arm of a skeleton."""
+
+    skeleton: Skeleton
+    side: str  # "l" or "r"
+
+    @cached_property
+    def joints(self) -> np.ndarray:
+        """Indices of sternoclavicular, acromioclavicular, shoulder, elbow, radiocarpal."""
+        s = self.side
+        return self.skeleton.indices(
+            f"{s}_sternoclavicular", f"{s}_acromioclavicular", f"{s}_shoulder", f"{s}_elbow", f"{s}_radiocarpal"
+        )
+
+    @cached_property
+    def upper(self) -> np.ndarray:
+        return self.skeleton.offsets_m[self.joints[3]]
+
+    @cached_property
+    def lower(self) -> np.ndarray:
+        return self.skeleton.offsets_m[self.joints[4]]
+
+    @cached_property
+    def rest_axis(self) -> np.ndarray:
+        """Unit rest shoulder-to-wrist direction in the shoulder's parent frame (about -Y)."""
+        return normalize(self.upper + self.lower)
+
+    @cached_property
+    def outward(self) -> float:
+        """+1 for the left arm (its outside is +X), -1 for the right."""
+        return 1.0 if self.side == "l" else -1.0
+
+    @cached_property
+    def paper_frame(self) -> np.ndarray:
+        """Columns: the paper's shoulder axes x (forward), y (figure's right), z (down the
+        limb) in our shoulder-parent frame."""
+        z = self.rest_axis
+        x = normalize(np.array([0.0, 0.0, 1.0]) - z[2] * z)
+        y = np.cross(z, x)
+        return np.stack([x, y, z], axis=1)
+
+
+def shoulder_position(geom: ArmGeometry, vt1_rot: np.ndarray, vt1_pos: np.ndarray,
+                      clavicle_rot: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """World position (B, 3) of the shoulder joint and world rotation (B, 3, 3) of its
+    parent (acromioclavicular), from vt1's world frame and optional sternoclavicular
+    local rotations (B, 3, 3) (identity in the paper)."""
+    off = geom.skeleton.offsets_m
+    sc, ac, sh = geom.joints[:3]
+    p_sc = vt1_pos + np.einsum("bij,j->bi", vt1_rot, off[sc])
+    r_sc = vt1_rot if clavicle_rot is None else vt1_rot @ clavicle_rot
+    p_ac = p_sc + np.einsum("bij,j->bi", r_sc, off[ac])
+    p_sh = p_ac + np.einsum("bij,j->bi", r_sc, off[sh])
+    return p_sh, r_sc
+
+
+def elevation_azimuth(geom: ArmGeometry, w: np.ndarray) -> np.ndarray:
+    """(B, 3, 3) rotation taking the rest limb axis to direction w (shoulder-parent frame),
+    by the paper's elevation and azimuth angles."""
+    p = geom.paper_frame
+    wp = w @ p  # components in the paper frame
+    elevation = np.arctan2(wp[:, 0], wp[:, 2])
+    azimuth = np.arctan2(-wp[:, 1], np.hypot(wp[:, 0], wp[:, 2]))
+    r_paper = axis_rotation("y", elevation) @ axis_rotation("x", azimuth)
+    return p @ r_paper @ p.T
+
+
+def solve_arm_paper(
+    geom: ArmGeometry,
+    parent_rot: np.ndarray,
+    shoulder_pos: np.ndarray,
+    wrist_target: np.ndarray,
+    hand_rot: np.ndarray,
+    local_rot: np.ndarray,
+    swivel_rad: float | np.ndarray = PAPER_SWIVEL_RAD,
+) -> np.ndarray:
+    """Fill shoulder, elbow and wrist local rotations of one arm in ``local_rot`` (B, J, 3, 3).
+
+    parent_rot: (B, 3, 3) world rotation of the acromioclavicular joint.
+    shoulder_pos, wrist_target: (B, 3) world positions (m). hand_rot: (B, 3, 3) world
+    rotation the hand must have. swivel_rad: elbow rotation about the shoulder-wrist
+    axis, positive = elbow out away from the body.
+    Returns (B,) bool: whether the wrist target was within reach.
+    """
+    w = np.einsum("bji,bj->bi", parent_rot, wrist_target - shoulder_pos)
+    dist = np.linalg.norm(w, axis=-1)
+    flex, reached = hinge_angle_for_reach(geom.upper, geom.lower, dist, ELBOW_SIGN)
+    flex = flex * (dist > 1e-9)
+    w0 = bone_end(geom.upper, geom.lower, flex, ELBOW_SIGN)
+    comp = rotation_between(w0, np.broadcast_to(geom.rest_axis, w0.shape))
+    swivel = matrix_from_rotvec(geom.rest_axis * (geom.outward * np.asarray(swivel_rad))[..., None]
+                                * np.ones((len(w), 1)))
+    direction = np.where(dist[:, None] > 1e-9, w, geom.rest_axis)
+    shoulder_local = elevation_azimuth(geom, direction) @ swivel @ comp
+    elbow_local = hinge(flex, ELBOW_SIGN)
+    _, _, sh, el, wr = geom.joints
+    local_rot[:, sh] = shoulder_local
+    local_rot[:, el] = elbow_local
+    forearm_world = parent_rot @ shoulder_local @ elbow_local
+    local_rot[:, wr] = np.swapaxes(forearm_world, -1, -2) @ hand_rot
+    return reached

@@ -1,0 +1,60 @@
+"""Two-bone geometry shared by the arm and leg solvers (pure, batched)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..transforms import axis_rotation, frame_from_axes, normalize
+
+
+def hinge_angle_for_reach(
+    upper: np.ndarray, lower: np.ndarray, distance: np.ndarray, sign: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Hinge angle about the joint's local +X that makes a two-bone chain span ``distance``.
+
+    upper: (3,) rest offset of the middle joint from the root joint (root frame).
+    lower: (3,) rest offset of the end joint from the middle joint (middle frame).
+    distance: (B,) wanted root-to-end distance, metres.
+    sign: +1 when flexion is a positive rotation about +X (knee), -1 when negative (elbow).
+
+    The law of cosines for non-collinear rest bones: with the hinge at angle a,
+    |upper + Rx(sign*a) lower|^2 = D^2, i.e. A cos a + B sin a = K. For collinear
+    bones this is the paper's elbow angle pi - arccos((u^2 + l^2 - D^2) / 2ul).
+    Returns (angle (B,) rad, reachable (B,) bool). Out of reach the chain is
+    as straight (or as folded) as it gets: no NaN.
+    """
+    ex, ey, ez = upper
+    fx, fy, fz = lower
+    a_coef = ey * fy + ez * fz
+    b_coef = sign * (ez * fy - ey * fz)
+    k = 0.5 * (np.asarray(distance) ** 2 - upper @ upper - lower @ lower) - ex * fx
+    r = np.hypot(a_coef, b_coef)
+    phi0 = np.arctan2(b_coef, a_coef)
+    c = k / r
+    reachable = (c <= 1.0) & (c >= -1.0)
+    angle = phi0 + np.arccos(np.clip(c, -1.0, 1.0))
+    return angle, reachable
+
+
+def hinge(angle: np.ndarray, sign: float) -> np.ndarray:
+    """(B, 3, 3) rotation of a hinge about local +X by sign * angle."""
+    return axis_rotation("x", sign * np.asarray(angle))
+
+
+def aim(
+    v_from: np.ndarray, side_from: np.ndarray, v_to: np.ndarray, side_to: np.ndarray
+) -> np.ndarray:
+    """Rotation taking direction v_from to v_to, and side_from (perpendicular-ish)
+    as close as possible to side_to. All (..., 3); returns (..., 3, 3)."""
+    f0 = frame_from_axes(side_from, v_from)
+    f1 = frame_from_axes(side_to, v_to)
+    return f1 @ np.swapaxes(f0, -1, -2)
+
+
+def bone_end(upper: np.ndarray, lower: np.ndarray, angle: np.ndarray, sign: float) -> np.ndarray:
+    """(B, 3) end of the two-bone chain in the root joint's frame for a hinge angle."""
+    return upper + np.einsum("bij,j->bi", hinge(angle, sign), lower)
+
+
+def unit(v: np.ndarray) -> np.ndarray:
+    return normalize(v)

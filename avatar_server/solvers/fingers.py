@@ -1,0 +1,68 @@
+"""Fingers: a relaxed rest pose and a grip value 0..1 that curls them.
+
+Each finger joint flexes about the axis perpendicular to its rest bone and to
+the palm normal (the palm faces the thigh at rest: -X for the left hand, +X for
+the right), so a positive angle curls the finger towards the palm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from ..skeleton import Skeleton
+from ..transforms import matrix_from_rotvec, normalize
+
+RELAXED_DEG = {"carpometacarpal": 0.0, "metacarpophalangeal": 12.0, "proximal": 15.0, "distal": 8.0,
+               "thumb": 8.0}
+FIST_DEG = {"carpometacarpal": 0.0, "metacarpophalangeal": 85.0, "proximal": 100.0, "distal": 60.0,
+            "thumb": 40.0}
+
+
+def _kind(name: str) -> str:
+    if name.endswith("_1"):
+        return "thumb"
+    for k in ("carpometacarpal", "metacarpophalangeal", "proximal", "distal"):
+        if k in name:
+            return k
+    raise ValueError(name)
+
+
+@dataclass(frozen=True)
+class HandGeometry:
+    skeleton: Skeleton
+    side: str
+
+    @cached_property
+    def joints(self) -> np.ndarray:
+        wrist = self.skeleton.index(f"{self.side}_radiocarpal")
+        return self.skeleton.descendants(wrist)
+
+    @cached_property
+    def axes(self) -> np.ndarray:
+        """(N, 3) flexion axis of each finger joint, in its own (rest-aligned) frame."""
+        skel = self.skeleton
+        palm = np.array([-1.0, 0.0, 0.0]) if self.side == "l" else np.array([1.0, 0.0, 0.0])
+        axes = []
+        for j in self.joints:
+            children = np.flatnonzero(skel.parents == j)
+            bone = skel.offsets_m[children[0]] if len(children) else skel.offsets_m[j]
+            axes.append(normalize(np.cross(bone, palm)))
+        return np.array(axes)
+
+    @cached_property
+    def relaxed_rad(self) -> np.ndarray:
+        return np.radians([RELAXED_DEG[_kind(self.skeleton.names[j])] for j in self.joints])
+
+    @cached_property
+    def fist_rad(self) -> np.ndarray:
+        return np.radians([FIST_DEG[_kind(self.skeleton.names[j])] for j in self.joints])
+
+
+def solve_fingers(geom: HandGeometry, grip: np.ndarray, local_rot: np.ndarray) -> None:
+    """Fill the finger joints of one hand in ``local_rot`` (B, J, 3, 3); grip (B,) in 0..1."""
+    g = np.clip(np.nan_to_num(np.asarray(grip, dtype=float)), 0.0, 1.0)[:, None]
+    angle = geom.relaxed_rad + g * (geom.fist_rad - geom.relaxed_rad)  # (B, N)
+    local_rot[:, geom.joints] = matrix_from_rotvec(geom.axes * angle[..., None])

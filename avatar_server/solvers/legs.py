@@ -1,0 +1,391 @@
+"""The paper's legs: a natural stance from the pelvis alone, and the kneeling
+state machine (standing -> knee bending -> knee on ground and back).
+
+Reading of the paper (docs/solvers.md, "Kneeling"):
+- Standing: each foot flat on the floor under its hip (at the rest stance
+  offset, turned with the pelvis's heading); the knee from the two-bone
+  identity between hip and ankle, bending forward.
+- Knee bending, entered when the hips drop below ``bend_enter`` of their
+  standing height: the ball of each foot (the toe joint, frame B0) is pinned
+  where it was; the ankle stays at its rest 90 degrees so shank and foot pivot
+  together about the toe; the triangle thigh (u), knee-to-toe (l) and
+  hip-to-toe (from the pelvis's height above the ground, dgl) gives the knee,
+  hip and toe angles. Horizontal motion of the pelvis sensor is ignored: the
+  hip keeps the horizontal offset from the toe it had on entry, and the root is
+  recomputed (Root' = Root B^-1 B0) so the pinned toes stay put.
+- Knee on ground, entered when a knee comes down to the floor: the lower legs
+  stay fixed, the thigh turns about the knee by a4 = arcsin(K/u) with K the
+  pelvis sensor's horizontal displacement since entry, and the root is
+  recomputed the same way.
+- Back up through the same states, with hysteresis on each threshold.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from ..skeleton import Skeleton
+from ..transforms import axis_rotation, normalize, yaw_of
+from .chains import aim, bone_end, hinge, hinge_angle_for_reach
+from .pose import Posture
+
+KNEE_SIGN = 1.0  # knee flexion is a positive rotation about +X (shank swings to -Z)
+X_AXIS = np.array([1.0, 0.0, 0.0])
+Z_AXIS = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class KneelParams:
+    """Thresholds of the kneeling state machine (fractions of the standing hip height)."""
+
+    bend_enter: float = 0.78
+    bend_exit: float = 0.84
+    knee_contact_m: float = 0.05  # knee joint centre height above the floor when the knee is down
+    ground_exit_m: float = 0.04  # the hips must rise this much above their knee-down height to leave
+
+
+@dataclass(frozen=True)
+class LegGeometry:
+    """Rest geometry of both legs of a skeleton (index 0 = left, 1 = right)."""
+
+    skeleton: Skeleton
+
+    @cached_property
+    def joints(self) -> np.ndarray:
+        """(2, 6): hip, knee, talocrural, tarsometatarsal, metatarsophalangeal, tarsal_interphalangeal."""
+        names = ("hip", "knee", "talocrural", "tarsometatarsal", "metatarsophalangeal", "tarsal_interphalangeal")
+        return np.stack([self.skeleton.indices(*(f"{s}_{n}" for n in names)) for s in "lr"])
+
+    @cached_property
+    def sacroiliac(self) -> int:
+        return self.skeleton.index("sacroiliac")
+
+    def _off(self, k: int) -> np.ndarray:
+        return self.skeleton.offsets_m[self.joints[:, k]]  # (2, 3)
+
+    @cached_property
+    def hip_in_root(self) -> np.ndarray:
+        return self.skeleton.offsets_m[self.sacroiliac] + self._off(0)
+
+    @cached_property
+    def thigh(self) -> np.ndarray:
+        return self._off(1)
+
+    @cached_property
+    def shank(self) -> np.ndarray:
+        return self._off(2)
+
+    @cached_property
+    def ankle_to_ball(self) -> np.ndarray:
+        return self._off(3) + self._off(4)
+
+    @cached_property
+    def rest(self) -> np.ndarray:
+        return self.skeleton.rest_positions_m
+
+    @cached_property
+    def hip_to_ankle_rest(self) -> np.ndarray:
+        """(2, 3) horizontal stance offset from each hip to its ankle at rest."""
+        v = self.rest[self.joints[:, 2]] - self.rest[self.joints[:, 0]]
+        v[:, 1] = 0.0
+        return v
+
+    @cached_property
+    def ankle_height(self) -> float:
+        return float(self.rest[self.joints[0, 2], 1])
+
+    @cached_property
+    def standing_hip_height(self) -> float:
+        return float(self.rest[self.joints[:, 0], 1].mean())
+
+    @cached_property
+    def knee_to_ball_rest(self) -> np.ndarray:
+        """(2, 3) rest vector from the ball of the foot up to the knee."""
+        return self.rest[self.joints[:, 1]] - self.rest[self.joints[:, 4]]
+
+    @cached_property
+    def hip_to_knee_rest(self) -> np.ndarray:
+        return self.rest[self.joints[:, 1]] - self.rest[self.joints[:, 0]]
+
+
+@dataclass
+class LegState:
+    """Per-avatar state of the kneeling state machine (B avatars)."""
+
+    posture: np.ndarray  # (B,) Posture
+    ball_pin: np.ndarray  # (B, 2, 3) pinned ball-of-foot positions (world)
+    heading_pin: np.ndarray  # (B,) heading (rad) on entering knee bending
+    hip_from_ball: np.ndarray  # (B, 2, 2) horizontal hip offset from the ball (heading frame: x, z)
+    knee_fixed: np.ndarray  # (B, 2, 3) knee positions frozen on the ground
+    lower_fixed: np.ndarray  # (B, 2, 3, 3) lower-leg world rotations frozen on the ground
+    thigh_on_entry: np.ndarray  # (B, 2, 3, 3) thigh world rotations on touching the ground
+    pelvis_on_entry: np.ndarray  # (B, 3) root position from the sensor on touching the ground
+    hip_height_on_entry: np.ndarray  # (B,) hip height above the floor on touching the ground
+
+    @classmethod
+    def new(cls, n: int) -> "LegState":
+        eye = np.broadcast_to(np.eye(3), (n, 2, 3, 3)).copy()
+        return cls(np.zeros(n, dtype=np.int64), np.zeros((n, 2, 3)), np.zeros(n), np.zeros((n, 2, 2)),
+                   np.zeros((n, 2, 3)), eye, eye.copy(), np.zeros((n, 3)), np.zeros(n))
+
+
+@dataclass
+class LegSolution:
+    """Leg joint rotations and the (possibly recomputed) root for B avatars."""
+
+    local: np.ndarray  # (B, 2, 6, 3, 3) local rotations of the six leg joints
+    root_pos: np.ndarray  # (B, 3)
+    ball: np.ndarray  # (B, 2, 3) ball-of-foot world positions
+    knee: np.ndarray  # (B, 2, 3)
+    thigh_rot: np.ndarray  # (B, 2, 3, 3) world
+    lower_rot: np.ndarray  # (B, 2, 3, 3) world rotation of the shank
+    hip: np.ndarray  # (B, 2, 3)
+
+
+def _heading(yaw: np.ndarray) -> np.ndarray:
+    return axis_rotation("y", yaw)
+
+
+def solve_standing(geom: LegGeometry, root_rot: np.ndarray, root_pos: np.ndarray, floor_y: float) -> LegSolution:
+    """Feet flat under the hips, knees by the two-bone identity (batched over B)."""
+    b = len(root_pos)
+    yaw = yaw_of(root_rot)
+    head = _heading(yaw)  # (B, 3, 3)
+    hip = root_pos[:, None] + np.einsum("bij,kj->bki", root_rot, geom.hip_in_root)  # (B, 2, 3)
+    ankle = hip + np.einsum("bij,kj->bki", head, geom.hip_to_ankle_rest)
+    ankle[..., 1] = floor_y + geom.ankle_height
+    local = np.broadcast_to(np.eye(3), (b, 2, 6, 3, 3)).copy()
+    lateral = np.einsum("bij,bjk->bik", np.swapaxes(root_rot, -1, -2), head)[..., 0]  # heading x in root frame
+    thigh_rot = np.empty((b, 2, 3, 3))
+    lower_rot = np.empty((b, 2, 3, 3))
+    knee = np.empty((b, 2, 3))
+    for k in range(2):
+        w = np.einsum("bji,bj->bi", root_rot, ankle[:, k] - hip[:, k])
+        dist = np.linalg.norm(w, axis=-1)
+        flex, _ = hinge_angle_for_reach(geom.thigh[k], geom.shank[k], dist, KNEE_SIGN)
+        flex = np.maximum(flex, 0.0)
+        w0 = bone_end(geom.thigh[k], geom.shank[k], flex, KNEE_SIGN)
+        hip_local = aim(w0, np.broadcast_to(X_AXIS, w0.shape), w, lateral)
+        knee_local = hinge(flex, KNEE_SIGN)
+        thigh_rot[:, k] = root_rot @ hip_local
+        lower_rot[:, k] = thigh_rot[:, k] @ knee_local
+        local[:, k, 0] = hip_local
+        local[:, k, 1] = knee_local
+        local[:, k, 2] = np.swapaxes(lower_rot[:, k], -1, -2) @ head
+        knee[:, k] = hip[:, k] + np.einsum("bij,j->bi", thigh_rot[:, k], geom.thigh[k])
+    ankle_pos = knee + np.einsum("bkij,kj->bki", lower_rot, geom.shank)
+    ball = ankle_pos + np.einsum("bij,kj->bki", head, geom.ankle_to_ball)
+    return LegSolution(local, root_pos.copy(), ball, knee, thigh_rot, lower_rot, hip)
+
+
+def _locals_from_world(root_rot, thigh_rot, lower_rot, head) -> np.ndarray:
+    b = len(root_rot)
+    local = np.broadcast_to(np.eye(3), (b, 2, 6, 3, 3)).copy()
+    rt = np.swapaxes(root_rot, -1, -2)
+    for k in range(2):
+        local[:, k, 0] = rt @ thigh_rot[:, k]
+        local[:, k, 1] = np.swapaxes(thigh_rot[:, k], -1, -2) @ lower_rot[:, k]
+        # ankle and tarsometatarsal stay at rest (the fixed 90 degrees); the toes lie flat
+        local[:, k, 4] = np.swapaxes(lower_rot[:, k], -1, -2) @ head
+    return local
+
+
+def solve_knee_bending(geom: LegGeometry, state: LegState, root_rot: np.ndarray, root_pos: np.ndarray,
+                       floor_y: float) -> LegSolution:
+    """Toes pinned, ankles at rest angle, knee/hip/toe angles from the hip height (batched)."""
+    head = _heading(state.heading_pin)
+    fwd = head[..., 2]  # (B, 3)
+    lateral = head[..., 0]
+    hip_sensor = root_pos[:, None] + np.einsum("bij,kj->bki", root_rot, geom.hip_in_root)
+    horiz = np.einsum("bij,bkj->bki", head[..., [0, 2]], state.hip_from_ball)  # (B, 2, 3)
+    hip = state.ball_pin + horiz
+    hip[..., 1] = hip_sensor[..., 1]
+    u = np.linalg.norm(geom.thigh, axis=-1)  # (2,)
+    lt = np.linalg.norm(geom.knee_to_ball_rest, axis=-1)
+    d_vec = hip - state.ball_pin
+    d = np.clip(np.linalg.norm(d_vec, axis=-1), np.abs(u - lt) + 1e-6, u + lt - 1e-6)
+    e1 = normalize(d_vec)
+    n = normalize(fwd[:, None] - np.sum(fwd[:, None] * e1, axis=-1, keepdims=True) * e1)
+    cos_a3 = np.clip((lt**2 + d**2 - u**2) / (2 * lt * d), -1.0, 1.0)
+    sin_a3 = np.sqrt(1.0 - cos_a3**2)
+    knee = state.ball_pin + lt[None, :, None] * (cos_a3[..., None] * e1 + sin_a3[..., None] * n)
+    hip = state.ball_pin + d[..., None] * e1
+    lat = np.broadcast_to(lateral[:, None], knee.shape)
+    lower_rot = aim(np.broadcast_to(geom.knee_to_ball_rest, knee.shape), np.broadcast_to(X_AXIS, knee.shape),
+                    knee - state.ball_pin, lat)
+    thigh_rot = aim(np.broadcast_to(geom.hip_to_knee_rest, knee.shape), np.broadcast_to(X_AXIS, knee.shape),
+                    knee - hip, lat)
+    local = _locals_from_world(root_rot, thigh_rot, lower_rot, head)
+    new_root = (hip - np.einsum("bij,kj->bki", root_rot, geom.hip_in_root)).mean(axis=1)
+    return LegSolution(local, new_root, state.ball_pin.copy(), knee, thigh_rot, lower_rot, hip)
+
+
+def solve_knee_on_ground(geom: LegGeometry, state: LegState, root_rot: np.ndarray, root_pos: np.ndarray,
+                         floor_y: float) -> LegSolution:
+    """Lower legs frozen; the thighs turn about the knees by arcsin(K/u)."""
+    head = _heading(state.heading_pin)
+    fwd = head[..., 2]
+    k_disp = np.sum((root_pos - state.pelvis_on_entry) * fwd, axis=-1)  # (B,)
+    u = np.linalg.norm(geom.thigh, axis=-1)
+    a4 = np.arcsin(np.clip(k_disp[:, None] / u[None, :], -1.0, 1.0))  # (B, 2)
+    turn = head[:, None] @ axis_rotation("x", a4) @ np.swapaxes(head, -1, -2)[:, None]
+    thigh_rot = turn @ state.thigh_on_entry
+    knee = state.knee_fixed
+    hip = knee - np.einsum("bkij,kj->bki", thigh_rot, geom.thigh)
+    local = _locals_from_world(root_rot, thigh_rot, state.lower_fixed, head)
+    new_root = (hip - np.einsum("bij,kj->bki", root_rot, geom.hip_in_root)).mean(axis=1)
+    return LegSolution(local, new_root, state.ball_pin.copy(), knee, thigh_rot, state.lower_fixed.copy(), hip)
+
+
+def _select(mask: np.ndarray, a: LegSolution, b: LegSolution) -> LegSolution:
+    """Per avatar: a where mask, else b."""
+    out = {}
+    for name in a.__dataclass_fields__:
+        x, y = getattr(a, name), getattr(b, name)
+        m = mask.reshape((-1,) + (1,) * (x.ndim - 1))
+        out[name] = np.where(m, x, y)
+    return LegSolution(**out)
+
+
+@dataclass
+class PaperLegs:
+    """The paper's leg solver with its per-avatar kneeling state (B avatars)."""
+
+    geom: LegGeometry
+    params: KneelParams = field(default_factory=KneelParams)
+    state: LegState | None = None
+
+    def reset(self, n: int) -> None:
+        self.state = LegState.new(n)
+
+    def _hip_height(self, root_rot: np.ndarray, root_pos: np.ndarray, floor_y: float) -> np.ndarray:
+        g = self.geom
+        return (root_pos[:, None, 1] + np.einsum("bj,kj->bk", root_rot[:, 1], g.hip_in_root)).mean(axis=1) - floor_y
+
+    def _pin(self, rows: np.ndarray | slice, standing: LegSolution, src: np.ndarray | slice,
+             root_rot: np.ndarray) -> None:
+        """Enter knee bending: pin the balls of the feet of the standing solution."""
+        st = self.state
+        yaw = yaw_of(root_rot[src])
+        head = _heading(yaw)
+        st.ball_pin[rows] = standing.ball[src]
+        st.heading_pin[rows] = yaw
+        rel = standing.hip[src] - standing.ball[src]
+        st.hip_from_ball[rows] = np.einsum("bji,bkj->bki", head[..., [0, 2]], rel)
+        st.posture[rows] = Posture.KNEE_BENDING
+
+    def _touch(self, rows, bend: LegSolution, src, root_pos: np.ndarray, hip_h: np.ndarray) -> None:
+        """Enter knee on ground: freeze the lower legs where the knee-bending solution has them."""
+        st = self.state
+        st.knee_fixed[rows] = bend.knee[src]
+        st.lower_fixed[rows] = bend.lower_rot[src]
+        st.thigh_on_entry[rows] = bend.thigh_rot[src]
+        st.pelvis_on_entry[rows] = root_pos[src]
+        st.hip_height_on_entry[rows] = hip_h[src]
+        st.posture[rows] = Posture.KNEE_ON_GROUND
+
+    def solve(self, root_rot: np.ndarray, root_pos: np.ndarray, floor_y: float) -> LegSolution:
+        """One tick for B avatars: update the state machine and solve the legs.
+
+        Transitions are decided on the state at the start of the tick: standing ->
+        knee bending (hips below ``bend_enter``), knee bending -> standing (above
+        ``bend_exit``), knee on ground -> knee bending (hips risen by
+        ``ground_exit_m``); then a knee-bending avatar whose knee reaches the floor
+        goes to knee on ground in the same tick.
+        """
+        b = len(root_pos)
+        if self.state is None or len(self.state.posture) != b:
+            self.reset(b)
+        st, p, g = self.state, self.params, self.geom
+        hip_h = self._hip_height(root_rot, root_pos, floor_y)
+        ratio = hip_h / g.standing_hip_height
+        standing = solve_standing(g, root_rot, root_pos, floor_y)
+        start = st.posture.copy()
+        enter = (start == Posture.STANDING) & (ratio < p.bend_enter)
+        if np.any(enter):
+            self._pin(enter, standing, enter, root_rot)
+        st.posture[(start == Posture.KNEE_BENDING) & (ratio > p.bend_exit)] = Posture.STANDING
+        up = (start == Posture.KNEE_ON_GROUND) & (hip_h > st.hip_height_on_entry + p.ground_exit_m)
+        st.posture[up] = Posture.KNEE_BENDING
+
+        sol = standing
+        if np.any(st.posture == Posture.KNEE_BENDING):
+            bend = solve_knee_bending(g, st, root_rot, root_pos, floor_y)
+            down = (st.posture == Posture.KNEE_BENDING) & (bend.knee[..., 1].min(axis=1) - floor_y < p.knee_contact_m)
+            if np.any(down):
+                self._touch(down, bend, down, root_pos, hip_h)
+            sol = _select(st.posture == Posture.KNEE_BENDING, bend, sol)
+        if np.any(st.posture == Posture.KNEE_ON_GROUND):
+            ground = solve_knee_on_ground(g, st, root_rot, root_pos, floor_y)
+            sol = _select(st.posture == Posture.KNEE_ON_GROUND, ground, sol)
+        return sol
+
+    def solve_sequence(self, root_rot: np.ndarray, root_pos: np.ndarray, floor_y: float,
+                       chunk: int = 256) -> tuple[LegSolution, np.ndarray]:
+        """F consecutive frames of one avatar from a fresh state; the same result as F
+        calls of :meth:`solve`, but each stretch between state changes is solved in one
+        vectorized call. Returns (solution, posture (F,))."""
+        n = len(root_pos)
+        self.reset(1)
+        p, g = self.params, self.geom
+        hip_h = self._hip_height(root_rot, root_pos, floor_y)
+        ratio = hip_h / g.standing_hip_height
+        out = solve_standing(g, root_rot, root_pos, floor_y)
+        posture = np.zeros(n, dtype=np.int64)
+        st = self.state
+        i, state = 0, Posture.STANDING
+        while i < n:
+            if state == Posture.STANDING:
+                idx = np.flatnonzero(ratio[i:] < p.bend_enter)
+                if len(idx) == 0:
+                    break
+                i += int(idx[0])
+                self._pin(slice(0, 1), out, slice(i, i + 1), root_rot)
+                state = Posture.KNEE_BENDING
+                continue
+            seg = slice(i, min(n, i + chunk))
+            m = seg.stop - seg.start
+            view = _broadcast_state(st, m)
+            if state == Posture.KNEE_BENDING:
+                sol = solve_knee_bending(g, view, root_rot[seg], root_pos[seg], floor_y)
+                leave = ratio[seg] > p.bend_exit
+                leave[0] = False
+                down = sol.knee[..., 1].min(axis=1) - floor_y < p.knee_contact_m
+                ev = np.flatnonzero(leave | down)
+            else:
+                sol = solve_knee_on_ground(g, view, root_rot[seg], root_pos[seg], floor_y)
+                rise = hip_h[seg] > st.hip_height_on_entry[0] + p.ground_exit_m
+                rise[0] = False
+                ev = np.flatnonzero(rise)
+            k = int(ev[0]) if len(ev) else m
+            _write(out, sol, slice(i, i + k), slice(0, k))
+            posture[i : i + k] = state
+            if not len(ev):
+                i += m
+                continue
+            t = i + k
+            if state == Posture.KNEE_ON_GROUND:
+                state = Posture.KNEE_BENDING
+            elif leave[k]:
+                state = Posture.STANDING
+                st.posture[0] = Posture.STANDING
+                posture[t] = Posture.STANDING
+                t += 1
+            else:
+                self._touch(slice(0, 1), sol, slice(k, k + 1), root_pos[seg], hip_h[seg])
+                state = Posture.KNEE_ON_GROUND
+            i = t
+        return out, posture
+
+
+def _broadcast_state(st: LegState, m: int) -> LegState:
+    return LegState(**{f: np.broadcast_to(getattr(st, f)[:1], (m,) + getattr(st, f).shape[1:])
+                       for f in st.__dataclass_fields__})
+
+
+def _write(dst: LegSolution, src: LegSolution, rows: slice, src_rows: slice) -> None:
+    for f in dst.__dataclass_fields__:
+        getattr(dst, f)[rows] = getattr(src, f)[src_rows]

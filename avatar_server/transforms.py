@@ -1,0 +1,326 @@
+"""Rotation and rigid-transform math, vectorized over any leading batch axes.
+
+Conventions (see docs/conventions.md):
+- Quaternions are stored **(w, x, y, z)**, shape (..., 4), unit length, Hamilton product.
+- Rotation matrices have shape (..., 3, 3) and act on column vectors: v' = R @ v.
+- ``a_from_b`` maps coordinates in frame b to frame a; composing
+  ``a_from_c = a_from_b @ b_from_c``.
+- Angles are radians.
+
+Everything here is pure numpy: no state, no I/O.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+EPS = 1e-12
+
+
+def normalize(v: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Unit vectors along ``axis``; zero vectors stay zero (no NaN)."""
+    v = np.asarray(v, dtype=float)
+    n = np.linalg.norm(v, axis=axis, keepdims=True)
+    return v / np.maximum(n, EPS)
+
+
+# --- quaternions (w, x, y, z) -------------------------------------------------
+
+
+def quat_identity(shape: tuple[int, ...] = ()) -> np.ndarray:
+    """Identity quaternions (w, x, y, z) of the given batch shape."""
+    q = np.zeros(shape + (4,))
+    q[..., 0] = 1.0
+    return q
+
+
+def quat_normalize(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions (w, x, y, z); a zero quaternion becomes identity."""
+    q = np.asarray(q, dtype=float)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    out = q / np.maximum(n, EPS)
+    bad = n[..., 0] < EPS
+    if np.any(bad):
+        out = out.copy()
+        out[bad] = (1.0, 0.0, 0.0, 0.0)
+    return out
+
+
+def quat_conjugate(q: np.ndarray) -> np.ndarray:
+    """Conjugate (the inverse of a unit quaternion), (w, x, y, z)."""
+    q = np.asarray(q, dtype=float)
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b of (w, x, y, z) quaternions: rotate by b, then by a."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors v (..., 3) by unit quaternions q (..., 4) in (w, x, y, z)."""
+    return np.einsum("...ij,...j->...i", matrix_from_quat(q), np.asarray(v, dtype=float))
+
+
+def matrix_from_quat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) from unit quaternions (..., 4) in (w, x, y, z)."""
+    q = quat_normalize(q)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    m = np.empty(q.shape[:-1] + (3, 3))
+    m[..., 0, 0] = 1 - 2 * (yy + zz)
+    m[..., 0, 1] = 2 * (xy - wz)
+    m[..., 0, 2] = 2 * (xz + wy)
+    m[..., 1, 0] = 2 * (xy + wz)
+    m[..., 1, 1] = 1 - 2 * (xx + zz)
+    m[..., 1, 2] = 2 * (yz - wx)
+    m[..., 2, 0] = 2 * (xz - wy)
+    m[..., 2, 1] = 2 * (yz + wx)
+    m[..., 2, 2] = 1 - 2 * (xx + yy)
+    return m
+
+
+def quat_from_matrix(m: np.ndarray) -> np.ndarray:
+    """Unit quaternions (w, x, y, z) with w >= 0 from rotation matrices (..., 3, 3).
+
+    Uses the numerically stable branch on the largest diagonal term.
+    """
+    m = np.asarray(m, dtype=float)
+    shape = m.shape[:-2]
+    m = m.reshape(-1, 3, 3)
+    q = np.empty((m.shape[0], 4))
+    t = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    d = np.stack([t, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
+    k = np.argmax(d, axis=1)
+
+    i = k == 0
+    s = np.sqrt(np.maximum(t[i] + 1.0, EPS)) * 2
+    q[i, 0] = 0.25 * s
+    q[i, 1] = (m[i, 2, 1] - m[i, 1, 2]) / s
+    q[i, 2] = (m[i, 0, 2] - m[i, 2, 0]) / s
+    q[i, 3] = (m[i, 1, 0] - m[i, 0, 1]) / s
+
+    i = k == 1
+    s = np.sqrt(np.maximum(1.0 + m[i, 0, 0] - m[i, 1, 1] - m[i, 2, 2], EPS)) * 2
+    q[i, 0] = (m[i, 2, 1] - m[i, 1, 2]) / s
+    q[i, 1] = 0.25 * s
+    q[i, 2] = (m[i, 0, 1] + m[i, 1, 0]) / s
+    q[i, 3] = (m[i, 0, 2] + m[i, 2, 0]) / s
+
+    i = k == 2
+    s = np.sqrt(np.maximum(1.0 + m[i, 1, 1] - m[i, 0, 0] - m[i, 2, 2], EPS)) * 2
+    q[i, 0] = (m[i, 0, 2] - m[i, 2, 0]) / s
+    q[i, 1] = (m[i, 0, 1] + m[i, 1, 0]) / s
+    q[i, 2] = 0.25 * s
+    q[i, 3] = (m[i, 1, 2] + m[i, 2, 1]) / s
+
+    i = k == 3
+    s = np.sqrt(np.maximum(1.0 + m[i, 2, 2] - m[i, 0, 0] - m[i, 1, 1], EPS)) * 2
+    q[i, 0] = (m[i, 1, 0] - m[i, 0, 1]) / s
+    q[i, 1] = (m[i, 0, 2] + m[i, 2, 0]) / s
+    q[i, 2] = (m[i, 1, 2] + m[i, 2, 1]) / s
+    q[i, 3] = 0.25 * s
+
+    q = quat_normalize(q)
+    q[q[:, 0] < 0] *= -1.0
+    return q.reshape(shape + (4,))
+
+
+def quat_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle (rad) of the rotation between unit quaternions a and b; q and -q are equal."""
+    d = np.abs(np.sum(quat_normalize(a) * quat_normalize(b), axis=-1))
+    return 2.0 * np.arccos(np.clip(d, -1.0, 1.0))
+
+
+def quat_from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Quaternions (w, x, y, z) rotating by ``angle`` (rad) about unit ``axis`` (..., 3)."""
+    axis = normalize(axis)
+    half = 0.5 * np.asarray(angle, dtype=float)[..., None]
+    return np.concatenate([np.cos(half), np.sin(half) * axis], axis=-1)
+
+
+def quat_slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Spherical interpolation from a (t=0) to b (t=1) along the shorter arc, (w, x, y, z)."""
+    a = quat_normalize(a)
+    b = quat_normalize(b)
+    t = np.asarray(t, dtype=float)[..., None]
+    d = np.sum(a * b, axis=-1, keepdims=True)
+    b = np.where(d < 0, -b, b)
+    d = np.abs(d)
+    theta = np.arccos(np.clip(d, -1.0, 1.0))
+    s = np.sin(theta)
+    small = s < 1e-6
+    wa = np.where(small, 1.0 - t, np.sin((1.0 - t) * theta) / np.where(small, 1.0, s))
+    wb = np.where(small, t, np.sin(t * theta) / np.where(small, 1.0, s))
+    return quat_normalize(wa * a + wb * b)
+
+
+# --- rotation matrices ------------------------------------------------------
+
+
+def matrix_from_rotvec(r: np.ndarray) -> np.ndarray:
+    """Rotation matrices from rotation vectors (axis * angle in rad), shape (..., 3)."""
+    r = np.asarray(r, dtype=float)
+    theta = np.linalg.norm(r, axis=-1)
+    k = r / np.maximum(theta, EPS)[..., None]
+    kx, ky, kz = np.moveaxis(k, -1, 0)
+    zero = np.zeros_like(kx)
+    kmat = np.stack(
+        [
+            np.stack([zero, -kz, ky], -1),
+            np.stack([kz, zero, -kx], -1),
+            np.stack([-ky, kx, zero], -1),
+        ],
+        -2,
+    )
+    s = np.sin(theta)[..., None, None]
+    c = np.cos(theta)[..., None, None]
+    eye = np.broadcast_to(np.eye(3), kmat.shape)
+    return eye + s * kmat + (1.0 - c) * (kmat @ kmat)
+
+
+def rotvec_from_matrix(m: np.ndarray) -> np.ndarray:
+    """Rotation vectors (axis * angle, rad, angle in [0, pi]) from rotation matrices."""
+    q = quat_from_matrix(m)
+    return rotvec_from_quat(q)
+
+
+def rotvec_from_quat(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (axis * angle, angle in [0, pi]) from (w, x, y, z) quaternions."""
+    q = quat_normalize(q)
+    q = np.where(q[..., :1] < 0, -q, q)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1)
+    angle = 2.0 * np.arctan2(s, q[..., 0])
+    scale = np.where(s > 1e-9, angle / np.maximum(s, EPS), 2.0)
+    return v * scale[..., None]
+
+
+def axis_rotation(axis: str, angle: np.ndarray) -> np.ndarray:
+    """Matrices (..., 3, 3) of a rotation by ``angle`` (rad) about the x, y or z axis."""
+    angle = np.asarray(angle, dtype=float)
+    c, s = np.cos(angle), np.sin(angle)
+    one, zero = np.ones_like(c), np.zeros_like(c)
+    if axis == "x":
+        rows = [[one, zero, zero], [zero, c, -s], [zero, s, c]]
+    elif axis == "y":
+        rows = [[c, zero, s], [zero, one, zero], [-s, zero, c]]
+    elif axis == "z":
+        rows = [[c, -s, zero], [s, c, zero], [zero, zero, one]]
+    else:
+        raise ValueError(f"axis must be 'x', 'y' or 'z', not {axis!r}")
+    return np.stack([np.stack(r, -1) for r in rows], -2)
+
+
+def matrix_from_euler(angles: np.ndarray, order: str) -> np.ndarray:
+    """Matrices from intrinsic Euler angles as BVH writes them.
+
+    ``order`` names the axes in channel order, e.g. "ZXY" for channels
+    Zrotation Xrotation Yrotation; the result is Rz @ Rx @ Ry (the first
+    channel is the outermost rotation). ``angles`` has shape (..., 3), rad.
+    """
+    angles = np.asarray(angles, dtype=float)
+    m = axis_rotation(order[0].lower(), angles[..., 0])
+    for i in (1, 2):
+        m = m @ axis_rotation(order[i].lower(), angles[..., i])
+    return m
+
+
+def euler_from_matrix(m: np.ndarray, order: str) -> np.ndarray:
+    """Inverse of :func:`matrix_from_euler` for a Tait-Bryan ``order`` such as "ZXY" (rad)."""
+    m = np.asarray(m, dtype=float)
+    idx = {"x": 0, "y": 1, "z": 2}
+    i, j, k = (idx[c] for c in order.lower())
+    if len({i, j, k}) != 3:
+        raise ValueError(f"only Tait-Bryan orders are supported, not {order!r}")
+    # parity of the permutation (i, j, k): +1 for cyclic (xyz, yzx, zxy)
+    sign = 1.0 if (j - i) % 3 == 1 else -1.0
+    # For R = Ri(a) Rj(b) Rk(c): R[i, k] = sign * sin(b)
+    sb = np.clip(sign * m[..., i, k], -1.0, 1.0)
+    b = np.arcsin(sb)
+    a = np.arctan2(-sign * m[..., j, k], m[..., k, k])
+    c = np.arctan2(-sign * m[..., i, j], m[..., i, i])
+    gimbal = np.abs(sb) > 1.0 - 1e-9
+    if np.any(gimbal):
+        # c is free: put all of the rotation into a.
+        a_g = np.arctan2(sign * m[..., k, j], m[..., j, j])
+        a = np.where(gimbal, a_g, a)
+        c = np.where(gimbal, 0.0, c)
+    return np.stack([a, b, c], axis=-1)
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest rotation matrices taking direction a to direction b (..., 3).
+
+    For opposite vectors the axis is chosen perpendicular to a (a half turn).
+    """
+    a = normalize(a)
+    b = normalize(b)
+    v = np.cross(a, b)
+    c = np.sum(a * b, axis=-1)
+    s = np.linalg.norm(v, axis=-1)
+    angle = np.arctan2(s, c)
+    # axis for (anti)parallel inputs: any perpendicular of a
+    alt = np.cross(a, np.array([1.0, 0.0, 0.0]))
+    alt2 = np.cross(a, np.array([0.0, 1.0, 0.0]))
+    alt = np.where(np.linalg.norm(alt, axis=-1, keepdims=True) < 1e-6, alt2, alt)
+    axis = np.where((s < 1e-9)[..., None], alt, v)
+    return matrix_from_rotvec(normalize(axis) * angle[..., None])
+
+
+def orthonormalize(m: np.ndarray) -> np.ndarray:
+    """Nearest rotation matrices to (..., 3, 3) by SVD (removes drift and scale)."""
+    u, _, vt = np.linalg.svd(m)
+    r = u @ vt
+    det = np.linalg.det(r)
+    if np.any(det < 0):
+        u = u.copy()
+        u[det < 0, :, -1] *= -1
+        r = u @ vt
+    return r
+
+
+def frame_from_axes(x_hint: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Rotation matrices whose y column is ``y`` and whose x column is ``x_hint``
+    made perpendicular to it; z = x cross y. Shapes (..., 3)."""
+    y = normalize(y)
+    x = x_hint - np.sum(x_hint * y, axis=-1, keepdims=True) * y
+    x = normalize(x)
+    z = np.cross(x, y)
+    return np.stack([x, y, z], axis=-1)
+
+
+def yaw_of(r: np.ndarray) -> np.ndarray:
+    """Heading (rad) about +Y of rotation matrices: the angle of their +Z axis
+    projected on the ground, measured from world +Z towards world +X."""
+    fwd = r[..., :, 2]
+    return np.arctan2(fwd[..., 0], fwd[..., 2])
+
+
+def swing_twist(r: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Split rotation matrices into R = swing @ twist, twist about ``axis`` (unit, (3,)).
+
+    Returns (swing matrices, twist angles in rad, in (-pi, pi]).
+    """
+    q = quat_from_matrix(r)
+    axis = normalize(np.asarray(axis, dtype=float))
+    proj = np.sum(q[..., 1:] * axis, axis=-1)
+    twist_angle = 2.0 * np.arctan2(proj, q[..., 0])
+    twist_angle = (twist_angle + np.pi) % (2 * np.pi) - np.pi
+    twist = matrix_from_rotvec(axis * twist_angle[..., None])
+    swing = r @ np.swapaxes(twist, -1, -2)
+    return swing, twist_angle
