@@ -34,9 +34,9 @@ import numpy as np
 
 from .errors import UsageError
 from .skeleton import Skeleton
-from .transforms import matrix_from_quat
+from .transforms import euler_from_matrix, matrix_from_quat
 
-__all__ = ["bvh_text", "write_bvh", "euler_deg_from_matrix"]
+__all__ = ["bvh_text", "write_bvh"]
 
 END_SITE_FRACTION = 0.6
 """An End Site continues its joint's bone by this fraction of the bone's length."""
@@ -45,40 +45,6 @@ _MIN_END_SITE_M = 0.01
 _MOTION_DECIMALS = 6
 _UNIT_SCALE = {"m": 1.0, "cm": 100.0}
 _HEAD_JOINT = "skullbase"
-
-
-def euler_deg_from_matrix(m: np.ndarray, order: str) -> np.ndarray:
-    """Intrinsic Euler angles (..., 3) in degrees, in channel ``order``, from rotation matrices (..., 3, 3).
-
-    The inverse of ``matrix_from_euler(radians(angles), order)`` (``R = R_a @ R_b @ R_c``)
-    for a Tait-Bryan order such as "ZXY". The first and third angles are in
-    (-180, 180], the middle one in [-90, 90]. Near the gimbal pole (middle angle
-    at +-90 deg) the third angle is computed from the matrix with the first one
-    removed, so the angles reproduce the matrix to rounding error at any pose;
-    at the pole itself the first angle is 0 and the third carries the rotation.
-    """
-    # Not transforms.euler_from_matrix: it takes its gimbal branch (third angle
-    # 0) whenever |sin(middle)| > 1 - 1e-9, i.e. up to 4.5e-5 rad (0.0026 deg)
-    # from the pole, and there loses a rotation of the order of that distance
-    # (0.17 mm of joint position at 89.998 deg). This version has no threshold.
-    m = np.asarray(m, dtype=float)
-    axes = order.upper()
-    if sorted(axes) != ["X", "Y", "Z"]:
-        raise UsageError(f"Euler order must be a permutation of 'XYZ', not {order!r}")
-    i, j, k = ("XYZ".index(c) for c in axes)
-    # +1 when (i, j, k) is cyclic (XYZ, YZX, ZXY), -1 otherwise.
-    s = 1.0 if (j - i) % 3 == 1 else -1.0
-    # R = Ri(a) Rj(b) Rk(c): R[j,k] = -s sin(a) cos(b), R[k,k] = cos(a) cos(b)
-    y_a, x_a = -s * m[..., j, k], m[..., k, k]
-    cos_b = np.hypot(x_a, y_a)
-    a = np.where(cos_b > 1e-12, np.arctan2(y_a, x_a), 0.0)
-    b = np.arctan2(s * m[..., i, k], np.hypot(m[..., i, i], m[..., i, j]))
-    # Row j of Ri(a)^T R = Rj(b) Rk(c) is row j of Rk(c): (s sin c at column i, cos c at column j).
-    ca, sa = np.cos(a), np.sin(a)
-    row_i = ca * m[..., j, i] + s * sa * m[..., k, i]
-    row_j = ca * m[..., j, j] + s * sa * m[..., k, j]
-    c = np.arctan2(s * row_i, row_j)
-    return np.degrees(np.stack([a, b, c], axis=-1))
 
 
 def _format_rows(data: np.ndarray, decimals: int) -> str:
@@ -235,7 +201,7 @@ def bvh_text(
         raise UsageError("local_rot or root_pos_m contains NaN or infinite values")
 
     header, channel_joints = _hierarchy(skeleton, order, scale)
-    euler = euler_deg_from_matrix(rot[:, channel_joints], order)  # (F, J, 3)
+    euler = np.degrees(euler_from_matrix(rot[:, channel_joints], order))  # (F, J, 3)
     euler[euler <= -180.0] += 360.0
     data = np.concatenate([pos * scale, euler.reshape(n_f, -1)], axis=1)
     motion = f"MOTION\nFrames: {n_f}\nFrame Time: {frame_time_s!r}\n"

@@ -46,7 +46,7 @@ class Mount:
     sensor_from_segment_wxyz: np.ndarray
 
     @staticmethod
-    def identity() -> "Mount":
+    def identity() -> Mount:
         return Mount(np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
 
     def to_dict(self) -> dict:
@@ -56,7 +56,7 @@ class Mount:
         }
 
     @classmethod
-    def from_dict(cls, data: dict) -> "Mount":
+    def from_dict(cls, data: dict) -> Mount:
         p = np.asarray(data["segment_in_sensor_m"], dtype=float)
         q = np.asarray(data["sensor_from_segment_wxyz"], dtype=float)
         if p.shape != (3,) or q.shape != (4,) or not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
@@ -141,20 +141,31 @@ def calibrate_from_pose(
     if dims.height is None:
         # skullbase height is the head sensor height less the typical HMD rise,
         # and the skull top is a head-length above it (H-Anim proportions).
-        skel0 = build_skeleton(dims)
         rise = TYPICAL_SENSOR_IN_SEGMENT_M[Role.HEAD][1]
         skull_base = head_sensor_h - rise
-        ratio = skel0.dims.height / skel0.rest_positions_m[skel0.index("skullbase"), 1]
-        dims = BodyDimensions(**{**dims.to_dict(), "height": float(skull_base * ratio)})
+        skel0 = build_skeleton(dims)
+        height = skel0.dims.height
+        # Given segment lengths do not scale with the height, so the skull base is
+        # not proportional to it: repeat the proportional step until it is in place.
+        for _ in range(20):
+            y0 = skel0.rest_positions_m[skel0.index("skullbase"), 1]
+            if abs(y0 - skull_base) < 1e-5:
+                break
+            height *= skull_base / y0
+            skel0 = build_skeleton(BodyDimensions(**{**dims.to_dict(), "height": float(height)}))
+        dims = BodyDimensions(**{**dims.to_dict(), "height": float(height)})
     if dims.upper_arm is None and dims.forearm is None:
         skel0 = build_skeleton(dims)
-        shoulder_y = skel0.rest_positions_m[skel0.index("l_shoulder"), 1] + floor_y_m
+        rest0 = skel0.rest_positions_m
+        shoulder_y = rest0[skel0.index("l_shoulder"), 1] + floor_y_m
         hand_rise = -TYPICAL_SENSOR_IN_SEGMENT_M[Role.LEFT_HAND][1]
         wrist_y = 0.5 * (pos[Role.LEFT_HAND, 1] + pos[Role.RIGHT_HAND, 1]) + hand_rise
         arm = shoulder_y - wrist_y
         u0, l0 = skel0.dims.upper_arm, skel0.dims.forearm
-        if 0.6 * (u0 + l0) < arm < 1.4 * (u0 + l0):
-            k = arm / (u0 + l0)
+        # The rest arm is not quite vertical: compare drops, which scale with the lengths.
+        drop0 = rest0[skel0.index("l_shoulder"), 1] - rest0[skel0.index("l_radiocarpal"), 1]
+        if 0.6 * drop0 < arm < 1.4 * drop0:
+            k = arm / drop0
             dims = BodyDimensions(**{**dims.to_dict(), "upper_arm": u0 * k, "forearm": l0 * k})
     skel = build_skeleton(dims)
 

@@ -22,7 +22,7 @@ class Role(IntEnum):
     RIGHT_HAND = 3
 
     @classmethod
-    def parse(cls, text: str) -> "Role":
+    def parse(cls, text: str) -> Role:
         """Role from its name ("head", "left_hand", ...), case-insensitive."""
         try:
             return cls[text.strip().upper()]
@@ -86,7 +86,7 @@ class SensorFrames:
     def __len__(self) -> int:
         return len(self.t_s)
 
-    def frame(self, i: int | slice) -> "SensorFrames":
+    def frame(self, i: int | slice) -> SensorFrames:
         """Frames i (a slice keeps the frame axis)."""
         if isinstance(i, int):
             i = slice(i, i + 1)

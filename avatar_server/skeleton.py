@@ -44,6 +44,10 @@ class BodyDimensions:
     joint centres. pelvis_to_neck: hip-joint midpoint to the base of the neck
     (vc7). neck: vc7 to the skull base. head: skull base to the top of the skull.
 
+    proportions_height: the height of the H-Anim default figure that sizes every
+    part no other field names (clavicles, pelvis, hands' inner proportions); by
+    default the one that makes the whole figure ``height`` tall.
+
     Posture offsets (may be negative), forward = +Z in the standing rest pose:
     neck_forward: vc7 ahead of the hip-joint midpoint. head_forward: skull base
     ahead of vc7. shoulder_forward: shoulder joints ahead of vc7.
@@ -66,13 +70,14 @@ class BodyDimensions:
     neck_forward: float | None = None
     head_forward: float | None = None
     shoulder_forward: float | None = None
+    proportions_height: float | None = None
 
     def to_dict(self) -> dict[str, float]:
         """The dimensions that are set, by name (metres)."""
         return {k: float(v) for k, v in asdict(self).items() if v is not None}
 
     @classmethod
-    def from_dict(cls, data: dict) -> "BodyDimensions":
+    def from_dict(cls, data: dict) -> BodyDimensions:
         """Inverse of :meth:`to_dict`; unknown keys or non-positive lengths raise ValueError."""
         known = {f.name for f in fields(cls)}
         unknown = set(data) - known
@@ -160,7 +165,7 @@ class Skeleton:
         inside[joint] = False
         return np.flatnonzero(inside)
 
-    def with_offsets(self, offsets_m: np.ndarray) -> "Skeleton":
+    def with_offsets(self, offsets_m: np.ndarray) -> Skeleton:
         return replace(self, offsets_m=np.array(offsets_m, dtype=float))
 
 
@@ -206,15 +211,35 @@ def _scale_offset_to(offsets: np.ndarray, j: int, length: float) -> None:
 def build_skeleton(dims: BodyDimensions | None = None) -> Skeleton:
     """The 87-joint H-Anim skeleton for a body.
 
-    The H-Anim default figure (1.7504 m) is scaled to ``dims.height`` and then
-    each given segment length replaces the scaled one; left and right are
-    symmetric. The rest pose is placed so the soles touch y = 0.
+    The H-Anim default figure (1.7504 m) is scaled uniformly and then each given
+    segment length replaces the scaled one; the scale is chosen so the figure's
+    height is ``dims.height`` (as near as the given lengths allow). Left and right
+    are symmetric; the rest pose stands with the soles on y = 0. Building again
+    from the resolved ``skeleton.dims`` gives the same skeleton.
     """
     dims = dims or BodyDimensions()
+    if dims.proportions_height:
+        return _build(dims, dims.proportions_height / DEFAULT_HEIGHT_M)
+    if not dims.height:
+        return _build(dims, 1.0)
+    scale = dims.height / DEFAULT_HEIGHT_M
+    for _ in range(8):
+        skel = _build(dims, scale)
+        err = dims.height - skel.dims.height
+        if abs(err) < 1e-9:
+            break
+        # d(height)/d(scale): what the scale still moves once named lengths are fixed
+        probe = _build(dims, scale * 1.01).dims.height - skel.dims.height
+        if abs(probe) < 1e-6:
+            break
+        scale = float(np.clip(scale + err * 0.01 * scale / probe, 0.3, 3.0))
+    return _build(dims, scale)
+
+
+def _build(dims: BodyDimensions, scale: float) -> Skeleton:
     table = joint_table()
     names, parents = table.names, table.parents
     ix = {n: i for i, n in enumerate(names)}
-    scale = (dims.height / DEFAULT_HEIGHT_M) if dims.height else 1.0
     centres = table.default_centres_m * scale
     offsets = centres.copy()
     offsets[1:] = centres[1:] - centres[parents[1:]]
@@ -262,33 +287,28 @@ def build_skeleton(dims: BodyDimensions | None = None) -> Skeleton:
             factor[2] = factor[0]
             scale_subtree(f"{side}_talocrural", factor)
 
-    if dims.pelvis_to_neck:
-        pos = rest()
-        hipmid = 0.5 * (pos[ix["l_hip"]] + pos[ix["r_hip"]])
-        k = dims.pelvis_to_neck / np.linalg.norm(pos[ix["vc7"]] - hipmid)
-        spine = ["vl4", "vl3", "vl2", "vl1"] + [f"vt{i}" for i in range(12, 0, -1)] + ["vc7"]
-        for n in spine:
-            offsets[ix[n]] *= k
-        root = pos[ix["humanoid_root"]]
-        offsets[ix["vl5"]] = (hipmid - root) + k * (pos[ix["vl5"]] - hipmid)
-    if dims.neck:
-        pos = rest()
-        k = dims.neck / np.linalg.norm(pos[ix["skullbase"]] - pos[ix["vc7"]])
-        for n in ["vc6", "vc5", "vc4", "vc3", "vc2", "vc1", "skullbase"]:
-            offsets[ix[n]] *= k
     spine_up = ["vl5", "vl4", "vl3", "vl2", "vl1"] + [f"vt{i}" for i in range(12, 0, -1)] + ["vc7"]
-    if dims.neck_forward is not None:
-        pos = rest()
-        hipmid = 0.5 * (pos[ix["l_hip"]] + pos[ix["r_hip"]])
-        delta = dims.neck_forward - (pos[ix["vc7"], 2] - hipmid[2])
-        for n in spine_up:
-            offsets[ix[n], 2] += delta / len(spine_up)
-    if dims.head_forward is not None:
-        pos = rest()
-        delta = dims.head_forward - (pos[ix["skullbase"], 2] - pos[ix["vc7"], 2])
-        neck_up = ["vc6", "vc5", "vc4", "vc3", "vc2", "vc1", "skullbase"]
-        for n in neck_up:
-            offsets[ix[n], 2] += delta / len(neck_up)
+    neck_up = ["vc6", "vc5", "vc4", "vc3", "vc2", "vc1", "skullbase"]
+
+    def fit(chain: list[str], base: np.ndarray, tip: str, forward: float | None, length: float | None) -> None:
+        """Shift the chain's offsets forward (z) so ``tip`` is ``forward`` ahead of ``base``,
+        then stretch them vertically (y) so it is ``length`` from it: exact in one pass."""
+        if forward is not None:
+            delta = forward - (rest()[ix[tip], 2] - base[2])
+            for n in chain:
+                offsets[ix[n], 2] += delta / len(chain)
+        if length:
+            pos = rest()
+            v = pos[ix[tip]] - base
+            start = pos[parents[ix[chain[0]]], 1] - base[1]  # the part of v_y the chain does not hold
+            want_y = np.sqrt(max(length**2 - v[0] ** 2 - v[2] ** 2, 1e-6))
+            k = (want_y - start) / (v[1] - start)
+            for n in chain:
+                offsets[ix[n], 1] *= k
+
+    pos = rest()
+    fit(spine_up, 0.5 * (pos[ix["l_hip"]] + pos[ix["r_hip"]]), "vc7", dims.neck_forward, dims.pelvis_to_neck)
+    fit(neck_up, rest()[ix["vc7"]], "skullbase", dims.head_forward, dims.neck)
     if dims.shoulder_forward is not None:
         pos = rest()
         for side in "lr":
@@ -341,5 +361,6 @@ def build_skeleton(dims: BodyDimensions | None = None) -> Skeleton:
         neck_forward=float(pos[ix["vc7"], 2] - hipmid[2]),
         head_forward=float(pos[ix["skullbase"], 2] - pos[ix["vc7"], 2]),
         shoulder_forward=float(pos[ix["l_shoulder"], 2] - pos[ix["vc7"], 2]),
+        proportions_height=float(scale * DEFAULT_HEIGHT_M),
     )
     return Skeleton(names, parents.copy(), offsets, head_top, resolved)

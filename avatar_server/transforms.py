@@ -147,10 +147,15 @@ def quat_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def quat_from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Quaternions (w, x, y, z) rotating by ``angle`` (rad) about unit ``axis`` (..., 3)."""
+    """Quaternions (w, x, y, z) rotating by ``angle`` (rad) about unit ``axis`` (..., 3).
+
+    ``axis`` (..., 3) and ``angle`` (...) broadcast against each other.
+    """
     axis = normalize(axis)
     half = 0.5 * np.asarray(angle, dtype=float)[..., None]
-    return np.concatenate([np.cos(half), np.sin(half) * axis], axis=-1)
+    xyz = np.sin(half) * axis
+    w = np.broadcast_to(np.cos(half), xyz.shape[:-1] + (1,))
+    return np.concatenate([w, xyz], axis=-1)
 
 
 def quat_slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -241,25 +246,33 @@ def matrix_from_euler(angles: np.ndarray, order: str) -> np.ndarray:
 
 
 def euler_from_matrix(m: np.ndarray, order: str) -> np.ndarray:
-    """Inverse of :func:`matrix_from_euler` for a Tait-Bryan ``order`` such as "ZXY" (rad)."""
+    """Inverse of :func:`matrix_from_euler`: intrinsic angles (..., 3), rad, in ``order``.
+
+    ``order`` is a Tait-Bryan order such as "ZXY" (any case); for
+    ``R = Ri(a) @ Rj(b) @ Rk(c)`` it returns (a, b, c) with a and c in [-pi, pi]
+    and the middle angle b in [-pi/2, pi/2]. b comes from atan2 (accurate up to
+    the pole), a from the third column, and c from the matrix with a removed, so
+    the angles reproduce ``m`` to rounding error at any pose, with no threshold
+    near the gimbal pole (b = +-pi/2). At the pole itself a is 0 and c carries
+    the rotation. Raises ValueError for any other order.
+    """
     m = np.asarray(m, dtype=float)
-    idx = {"x": 0, "y": 1, "z": 2}
-    i, j, k = (idx[c] for c in order.lower())
-    if len({i, j, k}) != 3:
-        raise ValueError(f"only Tait-Bryan orders are supported, not {order!r}")
-    # parity of the permutation (i, j, k): +1 for cyclic (xyz, yzx, zxy)
-    sign = 1.0 if (j - i) % 3 == 1 else -1.0
-    # For R = Ri(a) Rj(b) Rk(c): R[i, k] = sign * sin(b)
-    sb = np.clip(sign * m[..., i, k], -1.0, 1.0)
-    b = np.arcsin(sb)
-    a = np.arctan2(-sign * m[..., j, k], m[..., k, k])
-    c = np.arctan2(-sign * m[..., i, j], m[..., i, i])
-    gimbal = np.abs(sb) > 1.0 - 1e-9
-    if np.any(gimbal):
-        # c is free: put all of the rotation into a.
-        a_g = np.arctan2(sign * m[..., k, j], m[..., j, j])
-        a = np.where(gimbal, a_g, a)
-        c = np.where(gimbal, 0.0, c)
+    axes = order.lower()
+    if sorted(axes) != ["x", "y", "z"]:
+        raise ValueError(f"only Tait-Bryan orders (a permutation of 'XYZ') are supported, not {order!r}")
+    i, j, k = ("xyz".index(c) for c in axes)
+    # +1 when (i, j, k) is cyclic (xyz, yzx, zxy), -1 otherwise.
+    s = 1.0 if (j - i) % 3 == 1 else -1.0
+    # R[i, :] = (cos b cos c, -s cos b sin c, s sin b) at columns (i, j, k);
+    # R[j, k] = -s sin(a) cos(b), R[k, k] = cos(a) cos(b).
+    y_a, x_a = -s * m[..., j, k], m[..., k, k]
+    a = np.where(np.hypot(x_a, y_a) > 1e-12, np.arctan2(y_a, x_a), 0.0)
+    b = np.arctan2(s * m[..., i, k], np.hypot(m[..., i, i], m[..., i, j]))
+    # Row j of Ri(a)^T R = Rj(b) Rk(c) is row j of Rk(c): s sin c at column i, cos c at column j.
+    ca, sa = np.cos(a), np.sin(a)
+    row_i = ca * m[..., j, i] + s * sa * m[..., k, i]
+    row_j = ca * m[..., j, j] + s * sa * m[..., k, j]
+    c = np.arctan2(s * row_i, row_j)
     return np.stack([a, b, c], axis=-1)
 
 

@@ -9,10 +9,11 @@ import re
 import numpy as np
 import pytest
 
-from avatar_server.bvh_writer import _format_rows, bvh_text, euler_deg_from_matrix, write_bvh
+from avatar_server.bvh_writer import _format_rows, bvh_text, write_bvh
 from avatar_server.mocap.bvh import bvh_forward_kinematics, parse_bvh
 from avatar_server.skeleton import BodyDimensions, build_skeleton, forward_kinematics
 from avatar_server.transforms import (
+    euler_from_matrix,
     matrix_from_euler,
     matrix_from_quat,
     quat_from_axis_angle,
@@ -21,6 +22,11 @@ from avatar_server.transforms import (
 
 ORDERS = ["".join(p) for p in itertools.permutations("XYZ")]
 SKEL = build_skeleton()
+
+
+def euler_deg_from_matrix(m: np.ndarray, order: str) -> np.ndarray:
+    """The angles the writer puts in a MOTION row: transforms.euler_from_matrix in degrees."""
+    return np.degrees(euler_from_matrix(m, order))
 
 
 def random_pose(rng: np.random.Generator, n_frames: int, spread: float = 1.0):

@@ -24,8 +24,8 @@ from ..calibration import Mount
 from ..sensors import Role, SensorFrames
 from ..skeleton import BodyDimensions, build_skeleton
 from ..transforms import axis_rotation, frame_from_axes, normalize, quat_from_matrix
-from .bvh import BvhClip, bvh_forward_kinematics, end_site_positions
-from .names import JointMap, map_joints
+from .bvh import BvhClip, bvh_forward_kinematics
+from .names import JointMap, map_joints, tip_positions
 
 EVAL_POINTS = (
     "pelvis", "neck", "head", "l_shoulder", "r_shoulder", "l_elbow", "r_elbow", "l_wrist", "r_wrist",
@@ -197,24 +197,14 @@ def actor_from_clip(clip: BvhClip, name: str | None = None) -> VirtualActor:
     world_rot, world_pos = bvh_forward_kinematics(clip)
     first = 1 if has_converter_tpose(world_pos, jm) else 0
     world_rot, world_pos = world_rot[first:], world_pos[first:]
-    ends = end_site_positions(clip, world_rot, world_pos)
     p = dict(jm.points)
     spine_idx = list(jm.spine)
     p["neck"], spine_idx = _base_of_neck(world_pos, jm, spine_idx)
     pts = {k: world_pos[:, v] for k, v in p.items()}
     pts["pelvis"] = 0.5 * (pts["l_hip"] + pts["r_hip"])
-    head_top = ends.get(jm.head_top) if jm.head_top is not None else None
-    hand_tip = {}
-    for s in "lr":
-        j = jm.hand_tip.get(s)
-        if j is None:
-            hand_tip[s] = None
-        elif j in ends and np.linalg.norm(ends[j][0] - world_pos[0, j]) > 0.02:
-            hand_tip[s] = ends[j]
-        elif j != p[f"{s}_wrist"]:
-            hand_tip[s] = world_pos[:, j]
-        else:
-            hand_tip[s] = None
+    tips = tip_positions(clip, jm, world_rot, world_pos)
+    head_top = tips.get("head_top")
+    hand_tip = {s: tips.get(f"{s}_hand_tip") for s in "lr"}
     floor_y = _floor(pts)
     up = _upright_frame(pts)
     body = measure_body(pts, up, floor_y, head_top, hand_tip)

@@ -32,7 +32,7 @@ from ..transforms import axis_rotation
 
 CHANNEL_NAMES = frozenset(f"{a}{k}" for a in "XYZ" for k in ("position", "rotation"))
 
-# Candidate file units, metres per file unit, in order of preference on a tie.
+# Candidate file units, metres per file unit.
 UNIT_CANDIDATES: dict[str, float] = {
     "m": 1.0,
     "cm": 0.01,
@@ -102,14 +102,6 @@ class BvhClip:
     def channel_start(self, joint: int) -> int:
         """Column of ``motion`` holding the joint's first channel."""
         return sum(len(c) for c in self.channels[:joint])
-
-    def rest_positions(self) -> np.ndarray:
-        """(J, 3) joint positions in file units with all rotations zero and OFFSETs
-        as translations (root at its OFFSET). Not a neutral pose for every source."""
-        pos = np.zeros((self.n_joints, 3))
-        for j, p in enumerate(self.parents):
-            pos[j] = self.offsets[j] + (pos[p] if p >= 0 else 0.0)
-        return pos
 
 
 # --- parsing ----------------------------------------------------------------
@@ -253,7 +245,9 @@ class _HierarchyParser:
                 seen_offset = True
             elif tok.text == "CHANNELS":
                 if seen_channels:
-                    raise _fail(self.source, tok.line, f"expected one CHANNELS in joint {name!r}, got a second")
+                    raise _fail(
+                        self.source, tok.line, f"expected one CHANNELS in joint {name!r}, got a second"
+                    )
                 self.channels[index] = self._channels(name)
                 seen_channels = True
             elif tok.text == "JOINT":
@@ -293,7 +287,9 @@ class _HierarchyParser:
                     f"got {c.text!r}",
                 )
             if c.text in out:
-                raise _fail(self.source, c.line, f"expected distinct channels in joint {name!r}, got {c.text} twice")
+                raise _fail(
+                    self.source, c.line, f"expected distinct channels in joint {name!r}, got {c.text} twice"
+                )
             out.append(c.text)
         return tuple(out)
 

@@ -84,15 +84,14 @@ class _Scheme:
     points: dict[str, str]
     spine: tuple[str, ...]
     neck_chain: tuple[str, ...] = ()
-    # names that must be present besides the mapped ones, to tell schemes apart
-    signature: tuple[str, ...] = ()
     # per side: where the hand ends, tried in order: a joint name (its position)
     # or "<end>" (the wrist's own End Site, when it is not a zero placeholder)
     hand_tip: dict[str, tuple[str, ...]] = field(default_factory=dict)
     head_top: tuple[str, ...] = ("<end>",)
 
     def required(self) -> tuple[str, ...]:
-        return tuple(dict.fromkeys((*self.points.values(), *self.spine, *self.neck_chain, *self.signature)))
+        """Every name the scheme maps; a file is in the scheme when it has all of them."""
+        return tuple(dict.fromkeys((*self.points.values(), *self.spine, *self.neck_chain)))
 
 
 def _sides(pelvis: str, neck: str, head: str, left: dict[str, str], right: dict[str, str]) -> dict[str, str]:
@@ -268,16 +267,18 @@ def _tip(clip: BvhClip, look: _Lookup, candidates: tuple[str, ...], own: int) ->
     return None
 
 
-def _check_structure(clip: BvhClip, scheme: str, pts: dict[str, int], spine, neck_chain) -> None:
+def _check_structure(
+    clip: BvhClip, scheme: str, pts: dict[str, int], spine: tuple[int, ...], neck_chain: tuple[int, ...]
+) -> None:
     """Raise RetargetError when the mapped joints are not chained as a body is."""
-    chains = [("pelvis", *spine, "neck", *neck_chain, "head")]
+    chains = [(pts["pelvis"], *spine, pts["neck"], *neck_chain, pts["head"])]
     for s in "lr":
-        chains.append(("pelvis", f"{s}_clavicle", f"{s}_shoulder", f"{s}_elbow", f"{s}_wrist"))
-        chains.append(("pelvis", f"{s}_hip", f"{s}_knee", f"{s}_ankle", f"{s}_toe"))
+        chains.append(tuple(pts[f"{s}_{k}"] for k in ("clavicle", "shoulder", "elbow", "wrist")))
+        chains.append((pts["pelvis"], *(pts[f"{s}_{k}"] for k in ("hip", "knee", "ankle", "toe"))))
+        chains.append((pts["pelvis"], pts[f"{s}_clavicle"]))
     problems = []
     for chain in chains:
-        idx = [pts[c] if isinstance(c, str) else c for c in chain]
-        for a, b in zip(idx, idx[1:], strict=False):
+        for a, b in zip(chain, chain[1:], strict=False):
             if a == b or not _is_ancestor(clip.parents, a, b):
                 problems.append(f"{clip.names[a]} is not above {clip.names[b]}")
     if problems:

@@ -216,15 +216,17 @@ def _sample_fields(sample: SensorSample, roles_by_id: dict[int, Role], raw: byte
     if role != sample.role:
         raise UsageError(f"sample of sensor {sid} has role {Role(sample.role).label}, "
                          f"the header says {role.label}")
-    p = np.asarray(sample.position_m, dtype=np.float64)
-    q = np.asarray(sample.orientation_wxyz, dtype=np.float64)
-    if p.shape != (3,) or q.shape != (4,):
-        raise UsageError(f"sample position must be (3,) and orientation (4,), got {p.shape} and {q.shape}")
-    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q)) and math.isfinite(sample.t_s)):
-        raise UsageError(f"sample of sensor {sid} at t={sample.t_s!r} s has a non-finite time or pose; "
+    p = np.asarray(sample.position_m, dtype=np.float64).tolist()
+    q = np.asarray(sample.orientation_wxyz, dtype=np.float64).tolist()
+    if np.shape(p) != (3,) or np.shape(q) != (4,):
+        raise UsageError("sample position must have shape (3,) and orientation (4,), "
+                         f"got {np.shape(p)} and {np.shape(q)}")
+    t = float(sample.t_s)
+    if not (all(map(math.isfinite, p)) and all(map(math.isfinite, q)) and math.isfinite(t)):
+        raise UsageError(f"sample of sensor {sid} at t={t!r} s has a non-finite time or pose; "
                          "refusing to write a corrupt pose")
-    if not np.any(q):
-        raise UsageError(f"sample of sensor {sid} at t={sample.t_s!r} s has a zero quaternion")
+    if not any(q):
+        raise UsageError(f"sample of sensor {sid} at t={t!r} s has a zero quaternion")
     grip = sample.grip
     if grip is not None:
         grip = float(grip)
@@ -233,7 +235,7 @@ def _sample_fields(sample: SensorSample, roles_by_id: dict[int, Role], raw: byte
     if raw is not None:
         raw = bytes(raw)
     flags = FLAG_VALID if sample.valid else 0
-    return [float(sample.t_s), sid, flags, p.tolist(), q.tolist(), grip, raw]
+    return [t, sid, flags, p, q, grip, raw]
 
 
 # --- decoding ---------------------------------------------------------------------------

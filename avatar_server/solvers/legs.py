@@ -32,6 +32,7 @@ from ..transforms import axis_rotation, normalize, yaw_of
 from .chains import aim, bone_end, hinge, hinge_angle_for_reach
 from .pose import Posture
 
+CONTACT_TOLERANCE_M = 0.005
 KNEE_SIGN = 1.0  # knee flexion is a positive rotation about +X (shank swings to -Z)
 X_AXIS = np.array([1.0, 0.0, 0.0])
 Z_AXIS = np.array([0.0, 0.0, 1.0])
@@ -41,8 +42,8 @@ Z_AXIS = np.array([0.0, 0.0, 1.0])
 class KneelParams:
     """Thresholds of the kneeling state machine (fractions of the standing hip height)."""
 
-    bend_enter: float = 0.78
-    bend_exit: float = 0.84
+    bend_enter: float = 0.60
+    bend_exit: float = 0.66
     knee_contact_m: float = 0.05  # knee joint centre height above the floor when the knee is down
     ground_exit_m: float = 0.04  # the hips must rise this much above their knee-down height to leave
 
@@ -124,12 +125,13 @@ class LegState:
     thigh_on_entry: np.ndarray  # (B, 2, 3, 3) thigh world rotations on touching the ground
     pelvis_on_entry: np.ndarray  # (B, 3) root position from the sensor on touching the ground
     hip_height_on_entry: np.ndarray  # (B,) hip height above the floor on touching the ground
+    hip_height_on_bend: np.ndarray  # (B,) hip height above the floor on entering knee bending
 
     @classmethod
-    def new(cls, n: int) -> "LegState":
+    def new(cls, n: int) -> LegState:
         eye = np.broadcast_to(np.eye(3), (n, 2, 3, 3)).copy()
         return cls(np.zeros(n, dtype=np.int64), np.zeros((n, 2, 3)), np.zeros(n), np.zeros((n, 2, 2)),
-                   np.zeros((n, 2, 3)), eye, eye.copy(), np.zeros((n, 3)), np.zeros(n))
+                   np.zeros((n, 2, 3)), eye, eye.copy(), np.zeros((n, 3)), np.zeros(n), np.zeros(n))
 
 
 @dataclass
@@ -193,15 +195,35 @@ def _locals_from_world(root_rot, thigh_rot, lower_rot, head) -> np.ndarray:
     return local
 
 
+def contact_hip_forward(geom: LegGeometry, params: KneelParams) -> tuple[np.ndarray, np.ndarray]:
+    """Where the hip is, relative to the pinned ball of the foot, when the knee meets
+    the ground with the thigh upright: (forward offsets (2,), heights above the ball (2,))."""
+    lt = np.linalg.norm(geom.knee_to_ball_rest, axis=-1)
+    u = np.linalg.norm(geom.thigh, axis=-1)
+    forward = np.sqrt(np.maximum(lt**2 - params.knee_contact_m**2, 0.0))
+    return forward, params.knee_contact_m + u
+
+
 def solve_knee_bending(geom: LegGeometry, state: LegState, root_rot: np.ndarray, root_pos: np.ndarray,
-                       floor_y: float) -> LegSolution:
-    """Toes pinned, ankles at rest angle, knee/hip/toe angles from the hip height (batched)."""
+                       floor_y: float, params: KneelParams = KneelParams()) -> LegSolution:
+    """Toes pinned, ankles at their rest angle, knee/hip/toe angles from the hip height.
+
+    The hip's height comes from the pelvis sensor; its horizontal place does not
+    (the paper ignores it): it moves from its offset on entry, in front of the
+    pinned ball, to above the knee's ground contact as the hips go down.
+    """
     head = _heading(state.heading_pin)
     fwd = head[..., 2]  # (B, 3)
     lateral = head[..., 0]
     hip_sensor = root_pos[:, None] + np.einsum("bij,kj->bki", root_rot, geom.hip_in_root)
-    horiz = np.einsum("bij,bkj->bki", head[..., [0, 2]], state.hip_from_ball)  # (B, 2, 3)
-    hip = state.ball_pin + horiz
+    height = hip_sensor[..., 1] - state.ball_pin[..., 1]  # (B, 2)
+    x_contact, h_contact = contact_hip_forward(geom, params)
+    offset = state.hip_from_ball.copy()  # (B, 2, 2): (lateral, forward)
+    if x_contact is not None:
+        h_entry = state.hip_height_on_bend[:, None] - (state.ball_pin[..., 1] - floor_y)
+        s = np.clip((h_entry - height) / np.maximum(h_entry - h_contact, 1e-6), 0.0, 1.0)
+        offset[..., 1] += s * (x_contact - offset[..., 1])
+    hip = state.ball_pin + np.einsum("bij,bkj->bki", head[..., [0, 2]], offset)
     hip[..., 1] = hip_sensor[..., 1]
     u = np.linalg.norm(geom.thigh, axis=-1)  # (2,)
     lt = np.linalg.norm(geom.knee_to_ball_rest, axis=-1)
@@ -266,7 +288,7 @@ class PaperLegs:
         return (root_pos[:, None, 1] + np.einsum("bj,kj->bk", root_rot[:, 1], g.hip_in_root)).mean(axis=1) - floor_y
 
     def _pin(self, rows: np.ndarray | slice, standing: LegSolution, src: np.ndarray | slice,
-             root_rot: np.ndarray) -> None:
+             root_rot: np.ndarray, hip_h: np.ndarray) -> None:
         """Enter knee bending: pin the balls of the feet of the standing solution."""
         st = self.state
         yaw = yaw_of(root_rot[src])
@@ -275,6 +297,7 @@ class PaperLegs:
         st.heading_pin[rows] = yaw
         rel = standing.hip[src] - standing.ball[src]
         st.hip_from_ball[rows] = np.einsum("bji,bkj->bki", head[..., [0, 2]], rel)
+        st.hip_height_on_bend[rows] = hip_h[src]
         st.posture[rows] = Posture.KNEE_BENDING
 
     def _touch(self, rows, bend: LegSolution, src, root_pos: np.ndarray, hip_h: np.ndarray) -> None:
@@ -306,15 +329,15 @@ class PaperLegs:
         start = st.posture.copy()
         enter = (start == Posture.STANDING) & (ratio < p.bend_enter)
         if np.any(enter):
-            self._pin(enter, standing, enter, root_rot)
+            self._pin(enter, standing, enter, root_rot, hip_h)
         st.posture[(start == Posture.KNEE_BENDING) & (ratio > p.bend_exit)] = Posture.STANDING
         up = (start == Posture.KNEE_ON_GROUND) & (hip_h > st.hip_height_on_entry + p.ground_exit_m)
         st.posture[up] = Posture.KNEE_BENDING
 
         sol = standing
         if np.any(st.posture == Posture.KNEE_BENDING):
-            bend = solve_knee_bending(g, st, root_rot, root_pos, floor_y)
-            down = (st.posture == Posture.KNEE_BENDING) & (bend.knee[..., 1].min(axis=1) - floor_y < p.knee_contact_m)
+            bend = solve_knee_bending(g, st, root_rot, root_pos, floor_y, p)
+            down = (st.posture == Posture.KNEE_BENDING) & (bend.knee[..., 1].min(axis=1) - floor_y < p.knee_contact_m + CONTACT_TOLERANCE_M)
             if np.any(down):
                 self._touch(down, bend, down, root_pos, hip_h)
             sol = _select(st.posture == Posture.KNEE_BENDING, bend, sol)
@@ -343,17 +366,17 @@ class PaperLegs:
                 if len(idx) == 0:
                     break
                 i += int(idx[0])
-                self._pin(slice(0, 1), out, slice(i, i + 1), root_rot)
+                self._pin(slice(0, 1), out, slice(i, i + 1), root_rot, hip_h)
                 state = Posture.KNEE_BENDING
                 continue
             seg = slice(i, min(n, i + chunk))
             m = seg.stop - seg.start
             view = _broadcast_state(st, m)
             if state == Posture.KNEE_BENDING:
-                sol = solve_knee_bending(g, view, root_rot[seg], root_pos[seg], floor_y)
+                sol = solve_knee_bending(g, view, root_rot[seg], root_pos[seg], floor_y, p)
                 leave = ratio[seg] > p.bend_exit
                 leave[0] = False
-                down = sol.knee[..., 1].min(axis=1) - floor_y < p.knee_contact_m
+                down = sol.knee[..., 1].min(axis=1) - floor_y < p.knee_contact_m + CONTACT_TOLERANCE_M
                 ev = np.flatnonzero(leave | down)
             else:
                 sol = solve_knee_on_ground(g, view, root_rot[seg], root_pos[seg], floor_y)

@@ -97,7 +97,7 @@ class PaperSolver:
         vt1_rot, vt1_pos = solve_spine_paper(
             self.spine, root_rot, pose.root_pos_m, seg_rot[:, Role.HEAD], seg_pos[:, Role.HEAD], local
         )
-        for k, (arm, role) in enumerate(zip(self.arms, (Role.LEFT_HAND, Role.RIGHT_HAND))):
+        for k, (arm, role) in enumerate(zip(self.arms, (Role.LEFT_HAND, Role.RIGHT_HAND), strict=True)):
             sh_pos, parent_rot = shoulder_position(arm, vt1_rot, vt1_pos)
             pose.reached[:, k] = solve_arm_paper(arm, parent_rot, sh_pos, seg_pos[:, role], seg_rot[:, role], local)
             solve_fingers(self.hands[k], frames.grip[:, k], local)

@@ -55,6 +55,6 @@ class Pose:
         return forward_kinematics(skeleton, self.local_rot, self.root_pos_m)
 
     @staticmethod
-    def concat(poses: list["Pose"]) -> "Pose":
+    def concat(poses: list[Pose]) -> Pose:
         return Pose(*(np.concatenate([getattr(p, f) for p in poses]) for f in
                       ("root_pos_m", "local_rot", "posture", "kneel_style", "reached")))
