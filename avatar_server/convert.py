@@ -7,6 +7,7 @@ never the clip's joints.
 
 from __future__ import annotations
 
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +88,7 @@ def convert_file(input_path: Path, output_path: Path, *, bvh_scale: float | None
             header.mounts = typical_mounts()
     else:
         raise UsageError(f"{input_path}: expected a .bvh or .csv file, not {suffix or 'no extension'}")
+    header.created_utc = datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
     output_path.parent.mkdir(parents=True, exist_ok=True)
     write_recording(output_path, header, samples)
     return header, len(samples)

@@ -47,12 +47,7 @@ ALLOWED = {("avatar_server.evaluate", "time"), ("avatar_server.cli", "time"), ("
 
 MONOTONIC_TIMERS = {"perf_counter", "perf_counter_ns", "monotonic", "monotonic_ns", "process_time"}
 
-PENDING = {
-    ("avatar_server.recording.format", "datetime"): (
-        "RecordingHeader.created_utc defaults to datetime.now(UTC); the caller should pass the "
-        "creation time in, as every other timestamp is"
-    ),
-}
+PENDING: dict[tuple[str, str], str] = {}
 """Known violations waiting for a fix; test_pending_violations_are_still_there keeps this honest."""
 
 
@@ -158,11 +153,6 @@ def test_pending_violations_are_still_there():
         reached |= set(violations(m))
     stale = set(PENDING) - reached
     assert not stale, f"fixed, now remove from PENDING: {sorted(stale)}"
-
-
-@pytest.mark.xfail(strict=True, reason=PENDING[("avatar_server.recording.format", "datetime")])
-def test_the_recording_codec_reads_no_clock():
-    assert ("avatar_server.recording.format", "datetime") not in violations("avatar_server.recording.format")
 
 
 @pytest.mark.parametrize("module", sorted(m for m, name in ALLOWED if name == "time"))

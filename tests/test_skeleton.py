@@ -169,13 +169,9 @@ def test_segment_lengths_together_come_back_within_a_millimetre():
             assert getattr(skel.dims, name) == pytest.approx(value, abs=1e-3), name
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="skeleton.py bug: head_forward (and neck_forward) shift the neck (spine) joints along z "
-    "after neck (pelvis_to_neck) has set its length, so the length comes back up to ~5 mm off; "
-    "actor.measure_body passes all of them, so evaluation skeletons have the wrong neck",
-)
 def test_every_dimension_together_comes_back_within_a_millimetre():
+    # the posture offsets move joints along z after the neck and spine lengths are set;
+    # the lengths must still come back (actor.measure_body gives all of them at once)
     rng = np.random.default_rng(1)
     for _ in range(5):
         dims = {n: getattr(SKEL.dims, n) * rng.uniform(0.85, 1.15) for n in LENGTH_FIELDS if n != "height"}
@@ -192,20 +188,25 @@ def test_a_rebuild_from_the_resolved_dimensions_of_a_scaled_figure_is_the_same_s
         np.testing.assert_allclose(again.rest_positions_m, skel.rest_positions_m, atol=1e-4)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="skeleton.py: Skeleton.dims fed back to build_skeleton gives a different skeleton (up to "
-    "~5 mm) once any length differs from the scaled proportions: the resolved height rescales the "
-    "parts no field names, and the posture offsets change the neck length. convert.py stores "
-    "calib.skeleton.dims in a recording and offline.py rebuilds from it beside mounts made for the "
-    "first skeleton (harmless for height and arms only, the CLI's case; mm off with other lengths)",
-)
-@pytest.mark.parametrize("name", ["thigh", "pelvis_to_neck", "head_forward"])
+@pytest.mark.parametrize("name", DIM_FIELDS)
 def test_a_rebuild_from_the_resolved_dimensions_is_the_same_skeleton(name):
-    value = _values(name)[1]
-    skel = build_skeleton(BodyDimensions(**{name: value}))
-    again = build_skeleton(skel.dims)
-    np.testing.assert_allclose(again.rest_positions_m, skel.rest_positions_m, atol=1e-4)
+    # recordings store skeleton.dims and solving rebuilds from them beside mounts made for
+    # the first skeleton, so the rebuild must be that skeleton
+    for value in _values(name):
+        skel = build_skeleton(BodyDimensions(**{name: value}))
+        again = build_skeleton(skel.dims)
+        np.testing.assert_allclose(again.rest_positions_m, skel.rest_positions_m, atol=1e-4)
+
+
+def test_a_rebuild_of_a_fully_measured_body_is_the_same_skeleton():
+    rng = np.random.default_rng(2)
+    for height in (None, 1.7):
+        dims = {n: getattr(SKEL.dims, n) * rng.uniform(0.85, 1.15) for n in LENGTH_FIELDS if n != "height"}
+        dims |= {n: rng.uniform(-0.05, 0.06) for n in OFFSET_DIMENSIONS}
+        dims.pop("proportions_height", None)
+        skel = build_skeleton(BodyDimensions(height=height, **dims))
+        again = build_skeleton(skel.dims)
+        np.testing.assert_allclose(again.rest_positions_m, skel.rest_positions_m, atol=1e-4)
 
 
 def test_to_dict_and_from_dict_round_trip():

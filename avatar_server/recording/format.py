@@ -25,7 +25,6 @@ import zlib
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from functools import cached_property
 from pathlib import Path
 from typing import BinaryIO
@@ -62,10 +61,6 @@ class RecordingWarning(UserWarning):
     """A recording was read with damage or a truncated end; see ``Recording.warnings``."""
 
 
-def _now_utc() -> str:
-    return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
-
-
 @dataclass
 class SensorInfo:
     """One sensor in a recording: its record id, the body segment it is worn on, a label."""
@@ -93,7 +88,7 @@ class RecordingHeader:
     calibration: list[SensorSample] | None = None
     floor_y_m: float = 0.0
     source: dict = field(default_factory=dict)
-    created_utc: str = field(default_factory=_now_utc)
+    created_utc: str = ""  # ISO 8601 UTC; the caller stamps it (this module reads no clock)
     extra: dict = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
     unknown: dict = field(default_factory=dict)

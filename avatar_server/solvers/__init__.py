@@ -6,15 +6,16 @@ from ..calibration import Mount
 from ..errors import UsageError
 from ..sensors import Role
 from ..skeleton import Skeleton
+from .natural import NaturalSolver
 from .paper import PaperSolver
 from .pose import KneelStyle, Pose, Posture
 
-SOLVERS = {"paper": PaperSolver}
-DEFAULT_SOLVER = "paper"
+SOLVERS = {"natural": NaturalSolver, "paper": PaperSolver}
+DEFAULT_SOLVER = "natural"
 
 
 def make_solver(name: str, skeleton: Skeleton, mounts: dict[Role, Mount], floor_y_m: float = 0.0):
-    """A solver by name ("paper", ...) for one skeleton, its sensor mounts and floor height (m)."""
+    """A solver by name ("natural", "paper") for one skeleton, its sensor mounts and floor height (m)."""
     try:
         cls = SOLVERS[name]
     except KeyError:

@@ -1,0 +1,128 @@
+"""``--solver natural`` (the default): the paper's driver made to look like people.
+
+Head and spine follow the real spine's distribution and put the skull base on its
+target; clavicles and elbows follow the hand; the legs step, crouch and kneel
+(medical or firing, by context) with blended state changes. Each rule and what it
+bought on the dev clips: docs/solvers.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..calibration import Mount, segment_frames
+from ..sensors import Role, SensorFrames
+from ..skeleton import Skeleton
+from .arms import ArmGeometry
+from .fingers import HandGeometry, solve_fingers
+from .legs import LegGeometry
+from .natural_arms import NaturalArmParams, solve_arm_natural
+from .natural_legs import NaturalLegParams, NaturalLegs
+from .natural_spine import NaturalSpineParams, SpineModel, solve_spine_natural
+from .paper import _merge_valid, hold_invalid
+from .pose import KneelStyle, Pose
+
+NO_CONTEXT = -1
+CONTEXT_FLAGS = ("casualty_nearby", "weapon_drawn")
+
+
+def kneel_style_from_context(context: dict) -> int:
+    """The kneel a virtual environment's context asks for: a casualty nearby means the
+    medical kneel, a drawn weapon the firing kneel (the casualty wins when both are set);
+    no flag set: NO_CONTEXT (the legs choose)."""
+    unknown = set(context) - set(CONTEXT_FLAGS)
+    if unknown:
+        raise ValueError(f"unknown context {sorted(unknown)}; known: {', '.join(CONTEXT_FLAGS)}")
+    if context.get("casualty_nearby"):
+        return int(KneelStyle.MEDICAL)
+    if context.get("weapon_drawn"):
+        return int(KneelStyle.FIRING)
+    return NO_CONTEXT
+
+
+@dataclass
+class NaturalSolver:
+    """The natural driver for one skeleton, with per-avatar leg state; same API as PaperSolver."""
+
+    skeleton: Skeleton
+    mounts: dict[Role, Mount]
+    floor_y_m: float = 0.0
+    spine_params: NaturalSpineParams = field(default_factory=NaturalSpineParams)
+    arm_params: NaturalArmParams = field(default_factory=NaturalArmParams)
+    leg_params: NaturalLegParams = field(default_factory=NaturalLegParams)
+    name: str = "natural"
+
+    def __post_init__(self) -> None:
+        self.spine = SpineModel(self.skeleton, self.spine_params)
+        self.arms = (ArmGeometry(self.skeleton, "l"), ArmGeometry(self.skeleton, "r"))
+        self.hands = (HandGeometry(self.skeleton, "l"), HandGeometry(self.skeleton, "r"))
+        self.legs = NaturalLegs(LegGeometry(self.skeleton), self.leg_params)
+        self._last_good: SensorFrames | None = None
+        self._context: np.ndarray | None = None
+
+    def reset(self, n_avatars: int = 1) -> None:
+        self.legs.reset(n_avatars)
+        self._last_good = None
+
+    def set_context(self, context: dict, avatars: slice | np.ndarray | int = slice(None), n_avatars: int = 1) -> None:
+        """Apply a context message ({"casualty_nearby": bool, "weapon_drawn": bool})."""
+        if self._context is None or len(self._context) != n_avatars:
+            self._context = np.full(n_avatars, NO_CONTEXT)
+        self._context[avatars] = kneel_style_from_context(context)
+
+    def _context_for(self, b: int) -> np.ndarray:
+        if self._context is None or len(self._context) != b:
+            return np.full(b, NO_CONTEXT)
+        return self._context
+
+    def _new_pose(self, b: int) -> Pose:
+        local = np.broadcast_to(np.eye(3), (b, self.skeleton.n_joints, 3, 3)).copy()
+        return Pose(np.zeros((b, 3)), local, np.zeros(b, dtype=np.int64),
+                    np.full(b, KneelStyle.MEDICAL, dtype=np.int64), np.zeros((b, 2), dtype=bool))
+
+    def _finish(self, pose: Pose, frames: SensorFrames, seg_rot: np.ndarray, seg_pos: np.ndarray, sol,
+                posture: np.ndarray, style: np.ndarray) -> Pose:
+        joints = self.legs.geom.joints
+        for k in range(2):
+            pose.local_rot[:, joints[k]] = sol.local[:, k]
+        pose.root_pos_m[:] = sol.root_pos
+        pose.posture[:] = posture
+        pose.kneel_style[:] = style
+        root_rot = seg_rot[:, Role.PELVIS]
+        pose.local_rot[:, 0] = root_rot
+        vt1_rot, vt1_pos = solve_spine_natural(self.spine, root_rot, pose.root_pos_m, seg_rot[:, Role.HEAD],
+                                               seg_pos[:, Role.HEAD], pose.local_rot)
+        for k, (arm, role) in enumerate(zip(self.arms, (Role.LEFT_HAND, Role.RIGHT_HAND), strict=True)):
+            pose.reached[:, k] = solve_arm_natural(arm, vt1_rot, vt1_pos, seg_pos[:, role], seg_rot[:, role],
+                                                   pose.local_rot, self.arm_params)
+            solve_fingers(self.hands[k], frames.grip[:, k], pose.local_rot)
+        return pose
+
+    def solve(self, frames: SensorFrames) -> Pose:
+        """One tick for B avatars (frames' leading axis)."""
+        if self._last_good is not None and len(self._last_good) == len(frames):
+            merged = _merge_valid(frames, self._last_good)
+        else:
+            merged = frames
+        merged = hold_invalid(merged)
+        self._last_good = merged
+        seg_rot, seg_pos = segment_frames(merged, self.mounts)
+        pose = self._new_pose(len(frames))
+        sol, posture, style = self.legs.solve(seg_rot[:, Role.PELVIS], seg_pos[:, Role.PELVIS], self.floor_y_m,
+                                              merged.t_s, self._context_for(len(frames)))
+        return self._finish(pose, merged, seg_rot, seg_pos, sol, posture, style)
+
+    def solve_sequence(self, frames: SensorFrames, context: np.ndarray | None = None) -> Pose:
+        """F consecutive frames of one avatar from a fresh state; context (F,) kneel style per
+        frame (NO_CONTEXT = none)."""
+        self.reset(1)
+        frames = hold_invalid(frames)
+        seg_rot, seg_pos = segment_frames(frames, self.mounts)
+        n = len(frames)
+        ctx = np.full(n, NO_CONTEXT) if context is None else np.asarray(context)
+        pose = self._new_pose(n)
+        sol, posture, style = self.legs.solve_sequence(seg_rot[:, Role.PELVIS], seg_pos[:, Role.PELVIS],
+                                                       self.floor_y_m, frames.t_s, ctx)
+        return self._finish(pose, frames, seg_rot, seg_pos, sol, posture, style)

@@ -1,0 +1,158 @@
+"""The natural head and spine: a distribution that follows the real spine, solved
+so the skull base lands where the head sensor puts it.
+
+- Bend: the 5 lumbar segments share one per-segment bend and the 12 thoracic ones
+  another; the pair is solved (Gauss-Newton, a few steps) so the skull base reaches
+  its target, with a prior that a thoracic segment bends ``thoracic_bend_ratio``
+  as much as a lumbar one (the lumbar spine does most of the flexion).
+- Twist: ``trunk_twist_share`` of the head's twist relative to the pelvis goes to
+  the trunk, most of it to the thoracic segments (``lumbar_twist_share`` to the
+  lumbar ones); the neck takes the rest.
+- Neck: the head's orientation relative to vt1 is spread over the seven cervical
+  joints (``neck_share`` of it) and the skull base takes the remainder, so the
+  head has exactly the sensor's orientation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from ..skeleton import Skeleton
+from ..transforms import matrix_from_rotvec, rotvec_from_matrix, swing_twist
+from .spine import CERVICAL, LUMBAR_THORACIC
+
+N_LUMBAR = 5
+N_THORACIC = 12
+
+
+@dataclass(frozen=True)
+class NaturalSpineParams:
+    trunk_twist_share: float = 0.4
+    lumbar_twist_share: float = 0.25
+    thoracic_bend_ratio: float = 0.5
+    neck_share: float = 0.8
+    prior_weight_m: float = 0.05  # how strongly (m of skull-base error per rad) the bend prior holds
+    iterations: int = 4
+
+
+@dataclass(frozen=True)
+class SpineModel:
+    skeleton: Skeleton
+    params: NaturalSpineParams = field(default_factory=NaturalSpineParams)
+
+    @cached_property
+    def lt_index(self) -> np.ndarray:
+        return self.skeleton.indices(*LUMBAR_THORACIC)
+
+    @cached_property
+    def cervical_index(self) -> np.ndarray:
+        return self.skeleton.indices(*CERVICAL)
+
+    @cached_property
+    def skullbase(self) -> int:
+        return self.skeleton.index("skullbase")
+
+    @cached_property
+    def offsets(self) -> np.ndarray:
+        """(24, 3): offsets of vl4..vt1, vc7..vc1, skullbase (each carried by the joint before it)."""
+        off = self.skeleton.offsets_m
+        idx = list(self.lt_index[1:]) + list(self.cervical_index) + [self.skullbase]
+        return off[idx]
+
+    @cached_property
+    def vl5_offset(self) -> np.ndarray:
+        return self.skeleton.offsets_m[self.lt_index[0]]
+
+    @cached_property
+    def cervical_weights(self) -> np.ndarray:
+        """Share of the neck rotation each cervical joint takes (lower joints a little more)."""
+        w = np.linspace(1.2, 0.8, len(CERVICAL))
+        return w / w.sum() * self.params.neck_share
+
+
+def _chain_rotations(model: SpineModel, lumbar: np.ndarray, thoracic: np.ndarray) -> np.ndarray:
+    """(B, 17, 3, 3) root-relative world rotations of vl5..vt1 for per-segment rotation
+    vectors lumbar (B, 3) and thoracic (B, 3)."""
+    k_l = np.arange(1, N_LUMBAR + 1, dtype=float)
+    k_t = np.arange(1, N_THORACIC + 1, dtype=float)
+    lum = matrix_from_rotvec(lumbar[:, None, :] * k_l[None, :, None])  # (B, 5, 3, 3)
+    tho = matrix_from_rotvec(thoracic[:, None, :] * k_t[None, :, None])  # (B, 12, 3, 3)
+    return np.concatenate([lum, lum[:, -1:] @ tho], axis=1)
+
+
+def _skull_base(model: SpineModel, chain: np.ndarray, head_rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Skull base position (B, 3) relative to vl5 in the root frame, and the neck rotation
+    vector (B, 3) in vt1's frame, for trunk rotations ``chain`` and the head's rotation
+    ``head_rel`` (B, 3, 3) relative to the root."""
+    vt1 = chain[:, -1]
+    neck_rv = rotvec_from_matrix(np.swapaxes(vt1, -1, -2) @ head_rel)  # (B, 3)
+    cum = np.cumsum(model.cervical_weights)
+    neck = vt1[:, None] @ matrix_from_rotvec(neck_rv[:, None, :] * cum[None, :, None])  # (B, 7, 3, 3)
+    carriers = np.concatenate([chain, neck], axis=1)  # (B, 24, 3, 3): carry vl4..skullbase offsets
+    pos = np.einsum("bkij,kj->bi", carriers, model.offsets)
+    return pos, neck_rv
+
+
+def solve_spine_natural(
+    model: SpineModel,
+    root_rot: np.ndarray,
+    root_pos: np.ndarray,
+    head_rot: np.ndarray,
+    skullbase_target: np.ndarray,
+    local_rot: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fill ``local_rot`` (B, J, 3, 3) for the spine, neck and skull base; returns vt1's
+    world rotation (B, 3, 3) and position (B, 3)."""
+    p = model.params
+    b = len(root_pos)
+    rt = np.swapaxes(root_rot, -1, -2)
+    head_rel = rt @ head_rot
+    target = np.einsum("bij,bj->bi", rt, skullbase_target - root_pos) - model.vl5_offset
+    _, twist = swing_twist(head_rel, np.array([0.0, 1.0, 0.0]))
+    trunk_twist = p.trunk_twist_share * twist
+    tw_l = trunk_twist * p.lumbar_twist_share / N_LUMBAR
+    tw_t = trunk_twist * (1 - p.lumbar_twist_share) / N_THORACIC
+
+    # unknowns: per-segment lumbar bend (x, z); thoracic = ratio * lumbar + its own (x, z)
+    x = np.zeros((b, 4))
+    ratio = p.thoracic_bend_ratio
+
+    def rotvecs(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lum = np.stack([x[:, 0], tw_l, x[:, 1]], axis=-1)
+        tho = np.stack([ratio * x[:, 0] + x[:, 2], tw_t, ratio * x[:, 1] + x[:, 3]], axis=-1)
+        return lum, tho
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        lum, tho = rotvecs(x)
+        pos, _ = _skull_base(model, _chain_rotations(model, lum, tho), head_rel)
+        prior = p.prior_weight_m * x[:, 2:]  # keep the thoracic bend near its share
+        return np.concatenate([pos - target, prior], axis=1)  # (B, 5)
+
+    eps = 1e-4
+    for _ in range(p.iterations):
+        r0 = residual(x)
+        jac = np.empty((b, 5, 4))
+        for k in range(4):
+            dx = np.zeros(4)
+            dx[k] = eps
+            jac[:, :, k] = (residual(x + dx) - r0) / eps
+        jt = np.swapaxes(jac, 1, 2)
+        step = np.linalg.solve(jt @ jac + 1e-6 * np.eye(4), -np.einsum("bij,bj->bi", jt, r0)[..., None])[..., 0]
+        x = x + np.clip(step, -0.2, 0.2)
+
+    lum, tho = rotvecs(x)
+    chain = _chain_rotations(model, lum, tho)
+    _, neck_rv = _skull_base(model, chain, head_rel)
+    local_rot[:, model.lt_index[:N_LUMBAR]] = matrix_from_rotvec(lum)[:, None]
+    local_rot[:, model.lt_index[N_LUMBAR:]] = matrix_from_rotvec(tho)[:, None]
+    cerv = matrix_from_rotvec(neck_rv[:, None, :] * model.cervical_weights[None, :, None])
+    local_rot[:, model.cervical_index] = cerv
+    vt1_rel = chain[:, -1]
+    vc1_rel = vt1_rel @ matrix_from_rotvec(neck_rv * model.cervical_weights.sum())
+    local_rot[:, model.skullbase] = np.swapaxes(vc1_rel, -1, -2) @ head_rel
+    vt1_in_root = model.vl5_offset + np.einsum("bkij,kj->bi", chain[:, :-1], model.offsets[: N_LUMBAR + N_THORACIC - 1])
+    vt1_pos = root_pos + np.einsum("bij,bj->bi", root_rot, vt1_in_root)
+    return root_rot @ vt1_rel, vt1_pos
