@@ -130,13 +130,15 @@ def trivial_baseline(actor: VirtualActor) -> Solved:
     points = origin[:, None] + np.einsum("fij,pj->fpi", pelvis_rot, rel)
     for name in ("head", "l_wrist", "r_wrist"):
         points[:, EVAL_POINTS.index(name)] = truth.point(name)
-    rel_sp = np.einsum("ji,pj->pi", pelvis_rot[0], truth.spine[0] - origin[0]) if truth.spine.shape[1] else np.zeros((0, 3))
+    rel_sp = np.einsum("ji,pj->pi", pelvis_rot[0], truth.spine[0] - origin[0])
     spine = origin[:, None] + np.einsum("fij,pj->fpi", pelvis_rot, rel_sp)
     seg = truth.segment_rot.copy()
     return Solved(points, spine, _thorax(points), seg, 0.0)
 
 
-def evaluate_actor(actor: VirtualActor, solver_name: str, clip_name: str | None = None) -> tuple[EvaluationReport, dict]:
+def evaluate_actor(
+    actor: VirtualActor, solver_name: str, clip_name: str | None = None
+) -> tuple[EvaluationReport, dict]:
     """Solve and compare; returns (report, per-group error over time in cm for plots)."""
     solved = trivial_baseline(actor) if solver_name == TRIVIAL else solve_actor(actor, solver_name)
     truth = actor.truth

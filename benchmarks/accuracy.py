@@ -74,9 +74,11 @@ def main(argv: list[str] | None = None) -> int:
     print("per solver: jitter solved / true (m/s^3), foot skating (cm/s), solve time (ms per frame)")
     for solver in solvers:
         rs = [r for r in reports if r.solver == solver]
-        print(f"{solver:<10} jitter {np.mean([r.jitter_solved_m_s3 for r in rs]):8.1f} / "
-              f"{np.mean([r.jitter_true_m_s3 for r in rs]):8.1f}   skating {np.mean([r.foot_skating_cm_s for r in rs]):6.1f}"
-              f"   solve {np.mean([r.solve_ms_per_frame for r in rs]):.3f} ms/frame")
+        def mean(field: str, rs: list = rs) -> float:
+            return float(np.mean([getattr(r, field) for r in rs]))
+
+        print(f"{solver:<10} jitter {mean('jitter_solved_m_s3'):8.1f} / {mean('jitter_true_m_s3'):8.1f}"
+              f"   skating {mean('foot_skating_cm_s'):6.1f}   solve {mean('solve_ms_per_frame'):.3f} ms/frame")
     if args.json:
         Path(args.json).write_text(json.dumps([r.to_json_dict() for r in reports], indent=1))
     return 0

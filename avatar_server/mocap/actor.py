@@ -215,7 +215,8 @@ def actor_from_clip(clip: BvhClip, name: str | None = None) -> VirtualActor:
     goal = {Role.PELVIS: level, Role.HEAD: level}
     for role, s in ((Role.LEFT_HAND, "l"), (Role.RIGHT_HAND, "r")):
         tip = hand_tip[s]
-        along = (tip[up] - pts[f"{s}_wrist"][up]) if tip is not None else (pts[f"{s}_wrist"][up] - pts[f"{s}_elbow"][up])
+        wrist = pts[f"{s}_wrist"][up]
+        along = (tip[up] - wrist) if tip is not None else (wrist - pts[f"{s}_elbow"][up])
         along = normalize(along)
         hint = level[:, 0] if abs(np.dot(level[:, 0], along)) < 0.9 else level[:, 2]
         goal[role] = frame_from_axes(hint, -along)

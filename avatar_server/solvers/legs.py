@@ -337,7 +337,8 @@ class PaperLegs:
         sol = standing
         if np.any(st.posture == Posture.KNEE_BENDING):
             bend = solve_knee_bending(g, st, root_rot, root_pos, floor_y, p)
-            down = (st.posture == Posture.KNEE_BENDING) & (bend.knee[..., 1].min(axis=1) - floor_y < p.knee_contact_m + CONTACT_TOLERANCE_M)
+            knee_h = bend.knee[..., 1].min(axis=1) - floor_y
+            down = (st.posture == Posture.KNEE_BENDING) & (knee_h < p.knee_contact_m + CONTACT_TOLERANCE_M)
             if np.any(down):
                 self._touch(down, bend, down, root_pos, hip_h)
             sol = _select(st.posture == Posture.KNEE_BENDING, bend, sol)
