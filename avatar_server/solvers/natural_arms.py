@@ -1,7 +1,48 @@
 """The natural arm solver: clavicles that follow the hand, an elbow swivel that
 follows where the hand is and how it is turned, never inside the torso.
 
-(Scaffold: delegates to the paper's arm until the natural rules land.)
+Everything is computed for a left arm: the right arm's inputs are mirrored
+(x -> -x) into "left space" in the torso (vt1) frame and the results mirrored
+back, so both arms obey the same rules with the same parameters. Hand positions
+are measured from the rest shoulder in arm lengths (L = upper arm + forearm) in
+the vt1 frame: ``height`` (+up), ``forward`` (+Z) and ``lateral`` (+outwards).
+
+1. **Clavicle** (sternoclavicular joint; the acromioclavicular joint stays at
+   rest): elevation = ``elevation_max_deg`` x smoothstep of the hand's height
+   between ``elevation_from`` and ``elevation_to``; protraction =
+   ``protraction_max_deg`` x smoothstep of the hand's forward reach plus
+   ``across_weight`` x how far it reaches across the body, between
+   ``protraction_from`` and ``protraction_to``. Both smooth and bounded.
+2. **Elbow flexion** from the law of cosines (``chains.hinge_angle_for_reach``);
+   out of reach the arm is as straight as the bones allow and points at the target.
+3. **Swivel**: the elbow's direction e (perpendicular to the shoulder-wrist axis n)
+   is an angle phi in a reference frame (u, v) about n. The frame is the
+   parallel transport of a fixed frame at a pole direction p along the great
+   circle from p to n; it is smooth for every n except n = -p, the one
+   *singular direction*, which we put at ``singular_dir`` (pointing from the
+   shoulder medially and down into the chest: there the wrist would be inside
+   the ribcage at every distance from the shoulder). A continuous tangent frame on
+   the whole sphere cannot exist (hairy ball theorem); a blend of "down" and
+   "back/out" has two singular directions, both reachable (arm down-back-out and
+   up-forward-across), so we use the transport, whose single singular direction
+   is inside the body. phi = ``swivel_deg`` + ``swivel_height_deg`` x height +
+   ``swivel_forward_deg`` x forward + ``swivel_lateral_deg`` x lateral, clipped to
+   [``swivel_min_deg``, ``swivel_max_deg``]; phi = 0 is the elbow straight down
+   for an arm reaching forward (see ``reference_frame``). Positive phi = elbow
+   out/up.
+   The forearm's roll: the back-of-hand normal h says how the user turned the
+   forearm; the elbow direction that needs no pronation at the wrist is
+   e_roll = h x n (|e_roll| <= 1). e = normalize(e_pos + ``roll_weight`` x e_roll)
+   with ``roll_weight`` < 1, so the sum never vanishes: continuous.
+4. **Torso**: an elliptic capsule around the vt1 ... vl5 chain (semi-axes
+   ``torso_half_width`` x shoulder half-width sideways, ``torso_half_depth`` x it
+   front-to-back, widened by ``torso_margin_m`` for the arm's own flesh). When the
+   elbow or the forearm's middle would be inside, e is pushed along the capsule's
+   outward normal, in proportion to the depth (``avoid_steps`` smooth steps), so
+   the elbow slides out continuously.
+5. The shoulder's local rotation takes the bent arm's wrist onto n and its hinge
+   axis onto n x e; the wrist joint takes the rotation that gives the hand the
+   sensor's orientation exactly.
 """
 
 from __future__ import annotations
@@ -10,12 +51,174 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .arms import ArmGeometry, shoulder_position, solve_arm_paper
+from ..transforms import axis_rotation, frame_from_axes, normalize
+from .arms import ELBOW_SIGN, ArmGeometry, shoulder_position
+from .chains import bone_end, hinge, hinge_angle_for_reach
+
+MIRROR = np.array([-1.0, 1.0, 1.0])
+AVOID_GAIN = 4.0  # elbow-direction push per unit of penetration (one step)
 
 
 @dataclass(frozen=True)
 class NaturalArmParams:
-    """Named parameters of the natural arm rules (documented in docs/solvers.md)."""
+    """Named parameters of the natural arm rules (module docstring; docs/solvers.md).
+    Lengths in arm lengths unless named _m; numbers from benchmarks/elbow_study.py."""
+
+    # clavicle
+    elevation_max_deg: float = 20.0
+    elevation_from: float = -0.2
+    elevation_to: float = 0.9
+    protraction_max_deg: float = 15.0
+    protraction_from: float = 0.1
+    protraction_to: float = 0.9
+    across_weight: float = 0.5
+    # swivel
+    singular_dir: tuple[float, float, float] = (-0.6, -0.8, 0.0)  # left space, vt1 frame
+    swivel_deg: float = 30.0
+    swivel_height_deg: float = 0.0
+    swivel_forward_deg: float = 0.0
+    swivel_lateral_deg: float = 0.0
+    swivel_min_deg: float = -30.0
+    swivel_max_deg: float = 120.0
+    roll_weight: float = 0.0
+    # torso
+    torso_half_width: float = 0.75
+    torso_half_depth: float = 0.6
+    torso_margin_m: float = 0.03
+    avoid_steps: int = 3
+
+
+def smoothstep(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    t = np.clip((np.asarray(x) - lo) / (hi - lo), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def _mirror(geom: ArmGeometry) -> np.ndarray:
+    return np.ones(3) if geom.outward > 0 else MIRROR
+
+
+def arm_length(geom: ArmGeometry) -> float:
+    return float(np.linalg.norm(geom.upper) + np.linalg.norm(geom.lower))
+
+
+def rest_shoulder_in_vt1(geom: ArmGeometry) -> np.ndarray:
+    off = geom.skeleton.offsets_m
+    sc, ac, sh = geom.joints[:3]
+    return off[sc] + off[ac] + off[sh]
+
+
+def hand_features(geom: ArmGeometry, vt1_rot: np.ndarray, vt1_pos: np.ndarray, wrist_target: np.ndarray) -> np.ndarray:
+    """(B, 3) hand position from the rest shoulder, vt1 frame, left space, in arm lengths:
+    columns lateral (+out), height (+up), forward (+Z)."""
+    rel = np.einsum("bji,bj->bi", vt1_rot, wrist_target - vt1_pos) - rest_shoulder_in_vt1(geom)
+    return rel * _mirror(geom) / arm_length(geom)
+
+
+def clavicle_rotation(geom: ArmGeometry, q: np.ndarray, p: NaturalArmParams) -> np.ndarray:
+    """(B, 3, 3) sternoclavicular local rotation from hand features q (B, 3)."""
+    lat, height, fwd = q[:, 0], q[:, 1], q[:, 2]
+    elev = np.radians(p.elevation_max_deg) * smoothstep(height, p.elevation_from, p.elevation_to)
+    reach = fwd + p.across_weight * np.maximum(-lat, 0.0)
+    prot = np.radians(p.protraction_max_deg) * smoothstep(reach, p.protraction_from, p.protraction_to)
+    # left arm: +Z rotation lifts the +X clavicle; -Y rotation swings it forward
+    return axis_rotation("y", -geom.outward * prot) @ axis_rotation("z", geom.outward * elev)
+
+
+def transport(p: np.ndarray, n: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate v (3,) by the smallest rotation taking unit p (3,) onto unit n (B, 3)."""
+    c = n @ p
+    k = np.cross(p, n)
+    return v * c[:, None] + np.cross(k, v) + k * ((k @ v) / np.maximum(1.0 + c, 1e-9))[:, None]
+
+
+def reference_frame(n: np.ndarray, p: NaturalArmParams) -> tuple[np.ndarray, np.ndarray]:
+    """Swivel reference (u, v) (B, 3) perpendicular to n (B, 3, unit, left space, vt1 frame).
+
+    u is the transport, from the pole (-singular_dir) to n, of the direction that is
+    "down" for an arm reaching straight forward; v = n x u. Smooth except at
+    n = singular_dir."""
+    pole = -normalize(np.asarray(p.singular_dir, dtype=float))
+    fwd = np.array([0.0, 0.0, 1.0])
+    down = np.array([0.0, -1.0, 0.0])
+    # u at the pole: the transport of "down" from forward to the pole (well defined: pole != -fwd)
+    u_pole = transport(fwd, pole[None], down)[0]
+    u_pole = normalize(u_pole - (u_pole @ pole) * pole)
+    u = normalize(transport(pole, n, u_pole))
+    u = normalize(u - np.sum(u * n, axis=-1, keepdims=True) * n)
+    return u, np.cross(n, u)
+
+
+def swivel_angle(q: np.ndarray, p: NaturalArmParams) -> np.ndarray:
+    lat, height, fwd = q[:, 0], q[:, 1], q[:, 2]
+    phi = p.swivel_deg + p.swivel_height_deg * height + p.swivel_forward_deg * fwd + p.swivel_lateral_deg * lat
+    return np.radians(np.clip(phi, p.swivel_min_deg, p.swivel_max_deg))
+
+
+def elbow_direction(n: np.ndarray, q: np.ndarray, back_of_hand: np.ndarray, p: NaturalArmParams) -> np.ndarray:
+    """(B, 3) unit elbow direction perpendicular to n, before torso avoidance (left space)."""
+    u, v = reference_frame(n, p)
+    phi = swivel_angle(q, p)
+    e = np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v
+    if p.roll_weight:
+        e = e + p.roll_weight * np.cross(back_of_hand, n)
+    e = e - np.sum(e * n, axis=-1, keepdims=True) * n
+    return normalize(e)
+
+
+@dataclass(frozen=True)
+class Torso:
+    """Elliptic capsule (left space, vt1 frame): polyline ``points`` (K, 3), semi-axes (m)."""
+
+    points: np.ndarray
+    half_width: float
+    half_depth: float
+
+
+def torso_shape(geom: ArmGeometry, p: NaturalArmParams) -> Torso:
+    """The torso capsule from the skeleton's rest spine (vt1 .. vl5 and the hips)."""
+    skel = geom.skeleton
+    rest = skel.rest_positions_m
+    vt1 = rest[skel.index("vt1")]
+    names = ("vt1", "vt6", "vt12", "vl5")
+    pts = [rest[skel.index(nm)] - vt1 for nm in names]
+    hips = 0.5 * (rest[skel.index("l_hip")] + rest[skel.index("r_hip")]) - vt1
+    pts.append(hips)
+    half = abs(rest[geom.joints[2], 0] - vt1[0])  # half the shoulder width
+    return Torso(np.array(pts), p.torso_half_width * half + p.torso_margin_m,
+                 p.torso_half_depth * half + p.torso_margin_m)
+
+
+def torso_depth(torso: Torso, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Penetration (>0 inside, in units of the semi-axes) of points x (B, 3) into the
+    capsule, and the outward normal (B, 3) there."""
+    scale = np.array([1.0 / torso.half_width, 1.0 / torso.half_width, 1.0 / torso.half_depth])
+    best_d = np.full(len(x), np.inf)
+    best_v = np.zeros_like(x)
+    for a, b in zip(torso.points[:-1], torso.points[1:], strict=True):
+        # nearest point of the segment in the scaled x/z, measured along its own length
+        ab = b - a
+        t = np.clip(((x - a) @ ab) / (ab @ ab), 0.0, 1.0)
+        v = (x - (a + t[:, None] * ab)) * scale
+        d = np.linalg.norm(v, axis=-1)
+        better = d < best_d
+        best_d = np.where(better, d, best_d)
+        best_v = np.where(better[:, None], v, best_v)
+    normal = normalize(best_v * scale)
+    return 1.0 - best_d, normal
+
+
+def avoid_torso(torso: Torso, sh: np.ndarray, wrist: np.ndarray, n: np.ndarray, along: np.ndarray,
+                radius: np.ndarray, e: np.ndarray, steps: int) -> np.ndarray:
+    """Push the elbow direction e out of the torso capsule (all left space, vt1 frame)."""
+    for _ in range(steps):
+        elbow = sh + along[:, None] * n + radius[:, None] * e
+        push = np.zeros_like(e)
+        for x in (elbow, 0.5 * (elbow + wrist)):
+            depth, normal = torso_depth(torso, x)
+            push += np.maximum(depth, 0.0)[:, None] * normal * AVOID_GAIN
+        e = e + push
+        e = normalize(e - np.sum(e * n, axis=-1, keepdims=True) * n)
+    return e
 
 
 def solve_arm_natural(
@@ -31,5 +234,37 @@ def solve_arm_natural(
     one arm in ``local_rot`` (B, J, 3, 3). vt1_rot/vt1_pos: world frame of vt1 (where the
     clavicle hangs); wrist_target (B, 3) m and hand_rot (B, 3, 3): the hand segment's
     world frame from its sensor. Returns (B,) bool: wrist target reached."""
-    sh_pos, parent_rot = shoulder_position(geom, vt1_rot, vt1_pos)
-    return solve_arm_paper(geom, parent_rot, sh_pos, wrist_target, hand_rot, local_rot)
+    p = params
+    m = _mirror(geom)
+    q = hand_features(geom, vt1_rot, vt1_pos, wrist_target)
+    clav = clavicle_rotation(geom, q, p)
+    sh_pos, parent_rot = shoulder_position(geom, vt1_rot, vt1_pos, clav)
+    # the arm in left space, vt1 frame
+    sh = np.einsum("bji,bj->bi", vt1_rot, sh_pos - vt1_pos) * m
+    wr = np.einsum("bji,bj->bi", vt1_rot, wrist_target - vt1_pos) * m
+    w = wr - sh
+    dist = np.linalg.norm(w, axis=-1)
+    n = np.where(dist[:, None] > 1e-9, w / np.maximum(dist, 1e-12)[:, None], np.array([0.0, -1.0, 0.0]))
+    flex, reached = hinge_angle_for_reach(geom.upper, geom.lower, dist, ELBOW_SIGN)
+    w0 = bone_end(geom.upper, geom.lower, flex, ELBOW_SIGN)
+    d0 = np.linalg.norm(w0, axis=-1)
+    along = (w0 @ geom.upper) / d0
+    radius = np.sqrt(np.maximum(geom.upper @ geom.upper - along**2, 0.0))
+    back = np.einsum("bji,bj->bi", vt1_rot, hand_rot[:, :, 0]) * geom.outward * m
+    e = elbow_direction(n, q, back, p)
+    if p.avoid_steps:
+        e = avoid_torso(torso_shape(geom, p), sh, np.where(reached[:, None], wr, sh + n * d0[:, None]),
+                        n, along, radius, e, p.avoid_steps)
+    # back to the real side; then into the shoulder's parent (acromioclavicular) frame
+    n_p = np.einsum("bji,bj->bi", clav, n * m)
+    b_p = np.einsum("bji,bj->bi", clav, np.cross(n, e) * geom.outward * m)
+    x_axis = np.array([1.0, 0.0, 0.0])
+    shoulder_local = frame_from_axes(b_p, n_p) @ np.swapaxes(frame_from_axes(np.broadcast_to(x_axis, w0.shape), w0), -1, -2)
+    elbow_local = hinge(flex, ELBOW_SIGN)
+    sc, _, shj, el, wj = geom.joints
+    local_rot[:, sc] = clav
+    local_rot[:, shj] = shoulder_local
+    local_rot[:, el] = elbow_local
+    forearm_world = parent_rot @ shoulder_local @ elbow_local
+    local_rot[:, wj] = np.swapaxes(forearm_world, -1, -2) @ hand_rot
+    return reached

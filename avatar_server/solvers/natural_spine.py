@@ -21,7 +21,7 @@ from functools import cached_property
 import numpy as np
 
 from ..skeleton import Skeleton
-from ..transforms import matrix_from_rotvec, rotvec_from_matrix, swing_twist
+from ..transforms import matrix_from_rotvec, rotation_between, rotvec_from_matrix, swing_twist
 from .spine import CERVICAL, LUMBAR_THORACIC
 
 N_LUMBAR = 5
@@ -33,8 +33,9 @@ class NaturalSpineParams:
     trunk_twist_share: float = 0.4
     lumbar_twist_share: float = 0.25
     thoracic_bend_ratio: float = 0.5
-    neck_share: float = 0.8
+    neck_share: float = 0.65
     prior_weight_m: float = 0.05  # how strongly (m of skull-base error per rad) the bend prior holds
+    damping: float = 1e-5  # Levenberg-Marquardt damping (m^2 per rad^2)
     iterations: int = 4
 
 
@@ -67,9 +68,23 @@ class SpineModel:
         return self.skeleton.offsets_m[self.lt_index[0]]
 
     @cached_property
+    def bend_gain(self) -> float:
+        """How far the vl5->skull-base chord turns per radian of per-segment lumbar bend
+        (thoracic at ``thoracic_bend_ratio`` of it), at rest."""
+        beta = 1e-3
+        ratio = self.params.thoracic_bend_ratio
+        eye = np.eye(3)[None]
+        c0, _ = _skull_base(self, _chain_rotations(self, np.zeros((1, 3)), np.zeros((1, 3))), eye)
+        c1, _ = _skull_base(self, _chain_rotations(self, np.array([[beta, 0, 0]]), np.array([[ratio * beta, 0, 0]])),
+                            eye)
+        cos = np.dot(c0[0], c1[0]) / np.linalg.norm(c0[0]) / np.linalg.norm(c1[0])
+        return float(np.arccos(np.clip(cos, -1, 1)) / beta)
+
+    @cached_property
     def cervical_weights(self) -> np.ndarray:
-        """Share of the neck rotation each cervical joint takes (lower joints a little more)."""
-        w = np.linspace(1.2, 0.8, len(CERVICAL))
+        """Share of the neck rotation each cervical joint takes: more towards the top, where
+        the upper cervical joints carry most of a nod and a turn."""
+        w = np.linspace(0.6, 1.4, len(CERVICAL))
         return w / w.sum() * self.params.neck_share
 
 
@@ -117,8 +132,11 @@ def solve_spine_natural(
     tw_t = trunk_twist * (1 - p.lumbar_twist_share) / N_THORACIC
 
     # unknowns: per-segment lumbar bend (x, z); thoracic = ratio * lumbar + its own (x, z)
-    x = np.zeros((b, 4))
     ratio = p.thoracic_bend_ratio
+    x = np.zeros((b, 4))
+    rest_chord, _ = _skull_base(model, _chain_rotations(model, np.zeros((b, 3)), np.zeros((b, 3))), head_rel)
+    start = rotvec_from_matrix(rotation_between(rest_chord, target)) / model.bend_gain
+    x[:, 0], x[:, 1] = start[:, 0], start[:, 2]
 
     def rotvecs(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         lum = np.stack([x[:, 0], tw_l, x[:, 1]], axis=-1)
@@ -140,8 +158,16 @@ def solve_spine_natural(
             dx[k] = eps
             jac[:, :, k] = (residual(x + dx) - r0) / eps
         jt = np.swapaxes(jac, 1, 2)
-        step = np.linalg.solve(jt @ jac + 1e-6 * np.eye(4), -np.einsum("bij,bj->bi", jt, r0)[..., None])[..., 0]
-        x = x + np.clip(step, -0.2, 0.2)
+        step = np.linalg.solve(jt @ jac + p.damping * np.eye(4), -np.einsum("bij,bj->bi", jt, r0)[..., None])[..., 0]
+        # backtracking: the full, half or quarter step, whichever leaves the smallest residual
+        best_x, best_cost = x, np.sum(r0**2, axis=-1)
+        for frac in (1.0, 0.5, 0.25):
+            cand = x + frac * step
+            cost = np.sum(residual(cand) ** 2, axis=-1)
+            better = cost < best_cost
+            best_x = np.where(better[:, None], cand, best_x)
+            best_cost = np.where(better, cost, best_cost)
+        x = best_x
 
     lum, tho = rotvecs(x)
     chain = _chain_rotations(model, lum, tho)

@@ -1,0 +1,111 @@
+"""The natural head and spine: the skull base on its target, a spine-like distribution."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from avatar_server.skeleton import BodyDimensions, build_skeleton, forward_kinematics
+from avatar_server.solvers.natural_spine import N_LUMBAR, SpineModel, solve_spine_natural
+from avatar_server.solvers.spine import LUMBAR_THORACIC
+from avatar_server.transforms import axis_rotation, matrix_from_rotvec, rotvec_from_matrix
+
+
+@pytest.fixture(scope="module")
+def model():
+    return SpineModel(build_skeleton(BodyDimensions(height=1.7)))
+
+
+def _solve(model, head_rot, head_pos, root_rot=None):
+    skel = model.skeleton
+    b = len(head_pos)
+    root_rot = np.broadcast_to(np.eye(3), (b, 3, 3)).copy() if root_rot is None else root_rot
+    root_pos = np.tile(skel.offsets_m[0], (b, 1))
+    local = np.broadcast_to(np.eye(3), (b, skel.n_joints, 3, 3)).copy()
+    local[:, 0] = root_rot
+    vt1_rot, vt1_pos = solve_spine_natural(model, root_rot, root_pos, head_rot, head_pos, local)
+    world_rot, world_pos = forward_kinematics(skel, local, root_pos)
+    return local, world_rot, world_pos, vt1_rot, vt1_pos
+
+
+def test_skull_base_lands_on_reachable_targets_with_the_sensors_orientation(model):
+    """Reachable: the rest vl5 -> skull base chord turned up to 30 degrees (lateral and
+    sagittal bends, a little twist) and shortened up to 5 % (a slouch)."""
+    skel = model.skeleton
+    rng = np.random.default_rng(3)
+    n = 400
+    vl5 = skel.rest_positions_m[skel.index("vl5")]
+    chord = skel.rest_positions_m[skel.index("skullbase")] - vl5
+    axis = rng.normal(size=(n, 3)) * [1.0, 0.2, 1.0]
+    turn = axis / np.linalg.norm(axis, axis=1, keepdims=True) * rng.uniform(0, np.radians(30), (n, 1))
+    target = vl5 + np.einsum("nij,j->ni", matrix_from_rotvec(turn), chord) * rng.uniform(0.95, 1.0, (n, 1))
+    head_rot = matrix_from_rotvec(rng.normal(scale=0.35, size=(n, 3)))
+    _, world_rot, world_pos, vt1_rot, vt1_pos = _solve(model, head_rot, target)
+    sb = skel.index("skullbase")
+    err = np.linalg.norm(world_pos[:, sb] - target, axis=-1)
+    assert np.percentile(err, 99) < 0.005 and err.max() < 0.01
+    assert np.abs(world_rot[:, sb] - head_rot).max() < 1e-9
+    vt1 = skel.index("vt1")
+    assert np.abs(world_rot[:, vt1] - vt1_rot).max() < 1e-9
+    assert np.abs(world_pos[:, vt1] - vt1_pos).max() < 1e-9
+
+
+def _reachable_path(skel, n):
+    t = np.linspace(0, 1, n)
+    vl5 = skel.rest_positions_m[skel.index("vl5")]
+    chord = skel.rest_positions_m[skel.index("skullbase")] - vl5
+    turn = np.stack([0.45 * np.sin(2 * np.pi * t), 0.1 * np.sin(4 * np.pi * t), 0.3 * np.sin(4 * np.pi * t)], 1)
+    shrink = 1.0 - 0.03 * (1 - np.cos(2 * np.pi * t))
+    return vl5 + np.einsum("nij,j->ni", matrix_from_rotvec(turn), chord) * shrink[:, None], t
+
+
+def test_a_forward_bend_is_mostly_lumbar(model):
+    skel = model.skeleton
+    vl5 = skel.rest_positions_m[skel.index("vl5")]
+    chord = skel.rest_positions_m[skel.index("skullbase")] - vl5
+    bend = vl5 + axis_rotation("x", np.array([0.4]))[0] @ chord
+    local, *_ = _solve(model, axis_rotation("x", np.array([0.5])), bend[None])
+    angles = np.linalg.norm(rotvec_from_matrix(local[0, skel.indices(*LUMBAR_THORACIC)]), axis=-1)
+    assert angles[:N_LUMBAR].mean() > 1.5 * angles[N_LUMBAR:].mean()
+
+
+def test_a_head_nod_with_the_trunk_still_stays_in_the_neck(model):
+    """Looking down with the trunk still: the skull base moves where the neck's own
+    flexion takes it, and the solver leaves the trunk alone."""
+    skel = model.skeleton
+    nod = axis_rotation("x", np.linspace(0.0, 0.7, 8))
+    # forward model: trunk at rest, the nod spread over the neck as the solver spreads it
+    local = np.broadcast_to(np.eye(3), (8, skel.n_joints, 3, 3)).copy()
+    rv = rotvec_from_matrix(nod)
+    local[:, model.cervical_index] = matrix_from_rotvec(rv[:, None, :] * model.cervical_weights[None, :, None])
+    local[:, model.skullbase] = matrix_from_rotvec(rv * (1 - model.cervical_weights.sum()))
+    _, world = forward_kinematics(skel, local, np.tile(skel.offsets_m[0], (8, 1)))
+    target = world[:, model.skullbase]
+    assert np.linalg.norm(target[-1] - target[0]) > 0.02  # the skull base really moves
+    solved, *_ = _solve(model, nod, target)
+    trunk = np.degrees(np.linalg.norm(rotvec_from_matrix(solved[:, skel.indices(*LUMBAR_THORACIC)]), axis=-1))
+    assert trunk.max() < 0.5
+
+
+def test_twist_goes_more_to_the_thoracic_spine_than_the_lumbar(model):
+    skel = model.skeleton
+    rest = skel.rest_positions_m[skel.index("skullbase")]
+    local, *_ = _solve(model, axis_rotation("y", np.array([0.8])), rest[None])
+    yaw = rotvec_from_matrix(local[0, skel.indices(*LUMBAR_THORACIC)])[:, 1]
+    assert np.all(yaw > 0)
+    assert yaw[N_LUMBAR:].sum() > 2 * yaw[:N_LUMBAR].sum()
+
+
+def test_a_smooth_head_path_gives_a_smooth_spine(model):
+    skel = model.skeleton
+    steps = {}
+    for n in (600, 1200):
+        target, t = _reachable_path(skel, n)
+        head_rot = matrix_from_rotvec(np.stack([0.4 * np.sin(2 * np.pi * t), 0.9 * np.sin(6 * np.pi * t),
+                                                0.2 * np.cos(2 * np.pi * t)], 1))
+        local, _, world, *_ = _solve(model, head_rot, target)
+        assert np.linalg.norm(world[:, model.skullbase] - target, axis=-1).max() < 0.01
+        rel = np.swapaxes(local[:-1], -1, -2) @ local[1:]
+        steps[n] = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=-2, axis2=-1) - 1) / 2, -1, 1))).max()
+    assert steps[600] < 3.0
+    assert steps[1200] < 0.6 * steps[600]  # halving the step halves the turn: no jumps
