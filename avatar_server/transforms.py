@@ -15,12 +15,34 @@ from __future__ import annotations
 import numpy as np
 
 EPS = 1e-12
+_EYE3 = np.eye(3)
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for (..., 3) arrays (broadcasting); a leaner np.cross for the hot path."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
+def norm(v: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """Euclidean length over the last axis."""
+    v = np.asarray(v, dtype=float)
+    return np.sqrt(np.einsum("...i,...i->...", v, v))[..., None] if keepdims else np.sqrt(
+        np.einsum("...i,...i->...", v, v))
 
 
 def normalize(v: np.ndarray, axis: int = -1) -> np.ndarray:
     """Unit vectors along ``axis``; zero vectors stay zero (no NaN)."""
     v = np.asarray(v, dtype=float)
-    n = np.linalg.norm(v, axis=axis, keepdims=True)
+    if axis in (-1, v.ndim - 1):
+        n = norm(v, keepdims=True)
+    else:
+        n = np.linalg.norm(v, axis=axis, keepdims=True)
     return v / np.maximum(n, EPS)
 
 
@@ -97,47 +119,24 @@ def matrix_from_quat(q: np.ndarray) -> np.ndarray:
 def quat_from_matrix(m: np.ndarray) -> np.ndarray:
     """Unit quaternions (w, x, y, z) with w >= 0 from rotation matrices (..., 3, 3).
 
-    Uses the numerically stable branch on the largest diagonal term.
+    Shepperd's method: of the four ways to recover the quaternion, use the one
+    built on its largest component (all four computed, one selected per matrix).
     """
     m = np.asarray(m, dtype=float)
-    shape = m.shape[:-2]
-    m = m.reshape(-1, 3, 3)
-    q = np.empty((m.shape[0], 4))
-    t = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    d = np.stack([t, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
-    k = np.argmax(d, axis=1)
-
-    i = k == 0
-    s = np.sqrt(np.maximum(t[i] + 1.0, EPS)) * 2
-    q[i, 0] = 0.25 * s
-    q[i, 1] = (m[i, 2, 1] - m[i, 1, 2]) / s
-    q[i, 2] = (m[i, 0, 2] - m[i, 2, 0]) / s
-    q[i, 3] = (m[i, 1, 0] - m[i, 0, 1]) / s
-
-    i = k == 1
-    s = np.sqrt(np.maximum(1.0 + m[i, 0, 0] - m[i, 1, 1] - m[i, 2, 2], EPS)) * 2
-    q[i, 0] = (m[i, 2, 1] - m[i, 1, 2]) / s
-    q[i, 1] = 0.25 * s
-    q[i, 2] = (m[i, 0, 1] + m[i, 1, 0]) / s
-    q[i, 3] = (m[i, 0, 2] + m[i, 2, 0]) / s
-
-    i = k == 2
-    s = np.sqrt(np.maximum(1.0 + m[i, 1, 1] - m[i, 0, 0] - m[i, 2, 2], EPS)) * 2
-    q[i, 0] = (m[i, 0, 2] - m[i, 2, 0]) / s
-    q[i, 1] = (m[i, 0, 1] + m[i, 1, 0]) / s
-    q[i, 2] = 0.25 * s
-    q[i, 3] = (m[i, 1, 2] + m[i, 2, 1]) / s
-
-    i = k == 3
-    s = np.sqrt(np.maximum(1.0 + m[i, 2, 2] - m[i, 0, 0] - m[i, 1, 1], EPS)) * 2
-    q[i, 0] = (m[i, 1, 0] - m[i, 0, 1]) / s
-    q[i, 1] = (m[i, 0, 2] + m[i, 2, 0]) / s
-    q[i, 2] = (m[i, 1, 2] + m[i, 2, 1]) / s
-    q[i, 3] = 0.25 * s
-
-    q = quat_normalize(q)
-    q[q[:, 0] < 0] *= -1.0
-    return q.reshape(shape + (4,))
+    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    # 4 * q_i * q_j for each candidate row (largest of w, x, y, z)
+    cand = np.empty(m.shape[:-2] + (4, 4))
+    cand[..., 0, :] = np.stack([1 + m00 + m11 + m22, m21 - m12, m02 - m20, m10 - m01], -1)
+    cand[..., 1, :] = np.stack([m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20], -1)
+    cand[..., 2, :] = np.stack([m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21], -1)
+    cand[..., 3, :] = np.stack([m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22], -1)
+    diag = np.einsum("...ii->...i", cand)
+    k = np.argmax(diag, axis=-1)
+    q = np.take_along_axis(cand, k[..., None, None], axis=-2)[..., 0, :]
+    q = q / np.maximum(norm(q, keepdims=True), EPS)
+    return np.where(q[..., :1] < 0, -q, q)
 
 
 def quat_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -180,22 +179,23 @@ def quat_slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
 def matrix_from_rotvec(r: np.ndarray) -> np.ndarray:
     """Rotation matrices from rotation vectors (axis * angle in rad), shape (..., 3)."""
     r = np.asarray(r, dtype=float)
-    theta = np.linalg.norm(r, axis=-1)
+    theta = norm(r)
     k = r / np.maximum(theta, EPS)[..., None]
-    kx, ky, kz = np.moveaxis(k, -1, 0)
-    zero = np.zeros_like(kx)
-    kmat = np.stack(
-        [
-            np.stack([zero, -kz, ky], -1),
-            np.stack([kz, zero, -kx], -1),
-            np.stack([-ky, kx, zero], -1),
-        ],
-        -2,
-    )
-    s = np.sin(theta)[..., None, None]
-    c = np.cos(theta)[..., None, None]
-    eye = np.broadcast_to(np.eye(3), kmat.shape)
-    return eye + s * kmat + (1.0 - c) * (kmat @ kmat)
+    s = np.sin(theta)
+    c = np.cos(theta)
+    t = 1.0 - c
+    kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
+    m = np.empty(r.shape[:-1] + (3, 3))
+    m[..., 0, 0] = c + t * kx * kx
+    m[..., 0, 1] = t * kx * ky - s * kz
+    m[..., 0, 2] = t * kx * kz + s * ky
+    m[..., 1, 0] = t * kx * ky + s * kz
+    m[..., 1, 1] = c + t * ky * ky
+    m[..., 1, 2] = t * ky * kz - s * kx
+    m[..., 2, 0] = t * kx * kz - s * ky
+    m[..., 2, 1] = t * ky * kz + s * kx
+    m[..., 2, 2] = c + t * kz * kz
+    return m
 
 
 def rotvec_from_matrix(m: np.ndarray) -> np.ndarray:

@@ -138,36 +138,34 @@ def solve_spine_natural(
     start = rotvec_from_matrix(rotation_between(rest_chord, target)) / model.bend_gain
     x[:, 0], x[:, 1] = start[:, 0], start[:, 2]
 
-    def rotvecs(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        lum = np.stack([x[:, 0], tw_l, x[:, 1]], axis=-1)
-        tho = np.stack([ratio * x[:, 0] + x[:, 2], tw_t, ratio * x[:, 1] + x[:, 3]], axis=-1)
+    def rotvecs(x: np.ndarray, reps: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        tl, tt = np.tile(tw_l, reps), np.tile(tw_t, reps)
+        lum = np.stack([x[:, 0], tl, x[:, 1]], axis=-1)
+        tho = np.stack([ratio * x[:, 0] + x[:, 2], tt, ratio * x[:, 1] + x[:, 3]], axis=-1)
         return lum, tho
 
-    def residual(x: np.ndarray) -> np.ndarray:
-        lum, tho = rotvecs(x)
-        pos, _ = _skull_base(model, _chain_rotations(model, lum, tho), head_rel)
+    def residual(x: np.ndarray, reps: int = 1) -> np.ndarray:
+        """Residuals for ``reps`` stacked copies of the batch (one call for many candidates)."""
+        lum, tho = rotvecs(x, reps)
+        pos, _ = _skull_base(model, _chain_rotations(model, lum, tho), np.tile(head_rel, (reps, 1, 1)))
         prior = p.prior_weight_m * x[:, 2:]  # keep the thoracic bend near its share
-        return np.concatenate([pos - target, prior], axis=1)  # (B, 5)
+        return np.concatenate([pos - np.tile(target, (reps, 1)), prior], axis=1)  # (reps * B, 5)
 
     eps = 1e-4
+    probes = np.concatenate([np.zeros((1, 4)), eps * np.eye(4)])  # base point and 4 finite differences
+    fracs = np.array([1.0, 0.5, 0.25])
     for _ in range(p.iterations):
-        r0 = residual(x)
-        jac = np.empty((b, 5, 4))
-        for k in range(4):
-            dx = np.zeros(4)
-            dx[k] = eps
-            jac[:, :, k] = (residual(x + dx) - r0) / eps
+        r = residual((x[None] + probes[:, None]).reshape(-1, 4), 5).reshape(5, b, 5)
+        r0 = r[0]
+        jac = np.moveaxis((r[1:] - r0) / eps, 0, -1)  # (B, 5, 4)
         jt = np.swapaxes(jac, 1, 2)
         step = np.linalg.solve(jt @ jac + p.damping * np.eye(4), -np.einsum("bij,bj->bi", jt, r0)[..., None])[..., 0]
         # backtracking: the full, half or quarter step, whichever leaves the smallest residual
-        best_x, best_cost = x, np.sum(r0**2, axis=-1)
-        for frac in (1.0, 0.5, 0.25):
-            cand = x + frac * step
-            cost = np.sum(residual(cand) ** 2, axis=-1)
-            better = cost < best_cost
-            best_x = np.where(better[:, None], cand, best_x)
-            best_cost = np.where(better, cost, best_cost)
-        x = best_x
+        cands = x[None] + fracs[:, None, None] * step[None]
+        cost = np.sum(residual(cands.reshape(-1, 4), 3).reshape(3, b, 5) ** 2, axis=-1)  # (3, B)
+        best = np.argmin(cost, axis=0)
+        improved = cost[best, np.arange(b)] < np.sum(r0**2, axis=-1)
+        x = np.where(improved[:, None], cands[best, np.arange(b)], x)
 
     lum, tho = rotvecs(x)
     chain = _chain_rotations(model, lum, tho)
