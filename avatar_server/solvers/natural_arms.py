@@ -65,22 +65,22 @@ class NaturalArmParams:
     Lengths in arm lengths unless named _m; numbers from benchmarks/elbow_study.py."""
 
     # clavicle
-    elevation_max_deg: float = 20.0
-    elevation_from: float = -0.2
-    elevation_to: float = 0.9
-    protraction_max_deg: float = 15.0
+    elevation_max_deg: float = 30.0
+    elevation_from: float = -0.1
+    elevation_to: float = 1.0
+    protraction_max_deg: float = 20.0
     protraction_from: float = 0.1
     protraction_to: float = 0.9
     across_weight: float = 0.5
     # swivel
-    singular_dir: tuple[float, float, float] = (-0.6, -0.8, 0.0)  # left space, vt1 frame
-    swivel_deg: float = 30.0
+    singular_dir: tuple[float, float, float] = (0.0, 0.5, -0.87)  # left space, vt1 frame: up-back
+    swivel_deg: float = 26.0
     swivel_height_deg: float = 0.0
-    swivel_forward_deg: float = 0.0
-    swivel_lateral_deg: float = 0.0
-    swivel_min_deg: float = -30.0
+    swivel_forward_deg: float = 35.0
+    swivel_lateral_deg: float = 12.5
+    swivel_min_deg: float = -60.0
     swivel_max_deg: float = 120.0
-    roll_weight: float = 0.0
+    roll_weight: float = 0.85
     # torso
     torso_half_width: float = 0.75
     torso_half_depth: float = 0.6

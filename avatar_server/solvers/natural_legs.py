@@ -1,23 +1,379 @@
 """The natural leg solver: planted feet that step when the pelvis moves or turns
 away from them, crouching, and the medical and firing kneels chosen by context,
-with blended state changes.
+with blended state changes. The legs have no sensors: only the pelvis segment frame,
+the floor height, the timestamps and the context go in.
 
-(Scaffold: delegates to the paper's legs until the natural rules land.)
+The rules (parameters: :class:`NaturalLegParams`; what each bought: docs/solvers.md):
+
+- **Root**: the root stays where the pelvis sensor puts it, always. Legs reach down to
+  the feet by two-bone IK; a leg that cannot reach is as straight as it gets and points
+  at its foot (a jump).
+- **Planted feet**: each foot has a planted ball-of-foot position on the floor and a
+  heading. While planted it does not move at all (no skating).
+- **Neutral place** of a foot: under its hip at the rest stance (plus
+  ``stance_forward_m``, ``stance_width_m``), turned with the body's heading (toes out by
+  ``foot_out_deg``), shifted by the pelvis's smoothed horizontal velocity (time constant
+  ``velocity_tau_s``) times ``land_lookahead_s``, at most ``land_ahead_max_m``.
+- **Stepping** (standing only: hips above ``step_min_height`` of their standing height,
+  or a leg overstretched): a step starts when a planted ball is more than
+  ``step_trigger_m`` from its neutral place (taken without look-ahead), or its heading
+  is more than ``step_turn_deg`` off, or the leg is stretched beyond ``overstretch``
+  of its length. One foot at a time: the one furthest off. The swing lasts
+  ``swing_s`` minus ``swing_s_per_m_s`` per m/s of pelvis speed (at least
+  ``swing_min_s``), follows a smooth arc ``lift_m`` + ``lift_per_m_s`` x speed high, and
+  lands on the neutral place predicted for the landing time (re-predicted every tick).
+- **Crouch**: the feet stay planted and the knees bend by IK towards the feet's
+  direction (``knee_out_deg`` outwards); the feet stay flat until the ankle's
+  dorsiflexion reaches ``dorsi_max_deg``, then the heel rises about the ball.
+- **Knee down** (a leg's kneel weight 1): the knee rests on the floor
+  (``knee_contact_m``) a thigh's length from the hip, the shank lies back along the
+  floor, toes tucked (``kneel_toe_pitch_deg``). Entered when the hips are low enough for
+  a knee to reach the floor (within ``kneel_margin_m``) and either the context asks for
+  a kneel, or the pelvis is tilted beyond ``lie_tilt_deg`` (lying, crawling), or the
+  crouch IK would put a knee into the floor. Left when the hips rise more than
+  ``rise_exit_m`` above their lowest since the pelvis came upright (below
+  ``lie_exit_tilt_deg``), or get too high for the knees to reach the floor.
+- **Kneel style**: the context's (MEDICAL: both knees; FIRING: one knee, the rear
+  foot's, right when level, the other foot stepping to ``firing_front`` thigh lengths
+  in front of its hip). Without context: the geometry's (lying and crawling: both;
+  one knee forced into the floor: that knee, FIRING, the other foot stays planted;
+  both: MEDICAL).
+- **Blending**: the kneel weight of each leg moves between 0 and 1 in ``blend_s``
+  (smoothstep); targets (ankle, knee direction, foot angles) are blended, not rotations,
+  so the IK legs stay whole and continuous. Steps are continuous by construction.
+
+Posture reported: KNEE_ON_GROUND while a knee is down, KNEE_BENDING while the hips
+are below ``crouch_height`` of their standing height, STANDING otherwise.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .legs import LegGeometry, LegSolution, PaperLegs
-from .pose import KneelStyle
+from .legs import LegGeometry, LegSolution
+from .natural_legs_ik import LegDims, LegTargets, body_frame, hips_world, solve_targets
+from .pose import KneelStyle, Posture
+
+NO_CONTEXT = -1
 
 
 @dataclass(frozen=True)
 class NaturalLegParams:
     """Named parameters of the natural leg rules (documented in docs/solvers.md)."""
+
+    # stance and neutral foot place
+    stance_forward_m: float = 0.05  # ball forward of its rest place under the hip, heading frame (m)
+    stance_width_m: float = 0.0  # ball outward of its rest place (m)
+    foot_out_deg: float = 5.0  # toes turned out from the body's heading (deg)
+    knee_out_deg: float = 5.0  # knees point this much outward of the foot's heading (deg)
+    # velocity prediction
+    velocity_tau_s: float = 0.10  # time constant of the smoothed pelvis velocity (s)
+    land_lookahead_s: float = 0.30  # a step lands where the pelvis velocity carries neutral this long ahead (s)
+    land_ahead_max_m: float = 0.35  # at most this far ahead (m)
+    # stepping
+    step_trigger_m: float = 0.15  # planted ball this far from neutral starts a step (m)
+    step_turn_deg: float = 30.0  # planted heading this far off the body's starts a step (deg)
+    overstretch: float = 0.98  # hip-ankle distance beyond this fraction of the leg length starts a step
+    step_min_height: float = 0.70  # no new steps with the hips below this fraction of standing height
+    swing_s: float = 0.40  # swing duration when slow (s)
+    swing_s_per_m_s: float = 0.06  # swing shortens by this per m/s of pelvis speed (s per m/s)
+    swing_min_s: float = 0.20  # shortest swing (s)
+    lift_m: float = 0.04  # swing arc height when slow (m)
+    lift_per_m_s: float = 0.03  # extra arc height per m/s (m per m/s)
+    # crouch
+    crouch_height: float = 0.80  # hips below this fraction of standing height report KNEE_BENDING
+    dorsi_max_deg: float = 25.0  # ankle dorsiflexion beyond rest before the heel rises (deg)
+    heel_pitch_max_deg: float = 60.0  # highest heel lift (deg of foot pitch)
+    # kneeling
+    knee_contact_m: float = 0.05  # knee joint centre height when the knee is on the floor (m)
+    kneel_margin_m: float = 0.05  # a knee can go down when the hips are within thigh + contact + this (m)
+    rise_exit_m: float = 0.06  # hips rising this much above their kneeling low leave the kneel (m)
+    lie_tilt_deg: float = 50.0  # pelvis tilted beyond this with low hips: lying or crawling (deg)
+    lie_exit_tilt_deg: float = 35.0  # tilt below which the hips count as upright again (deg)
+    kneel_toe_pitch_deg: float = 70.0  # foot pitch with the toes tucked under, knee down (deg)
+    kneel_knee_forward: float = 0.3  # weight of the body's forward in the kneeling knee's direction
+    stagger_m: float = 0.12  # feet staggered more than this (along the heading): the rear knee goes down
+    firing_front: float = 0.9  # firing kneel: the front ball this many thigh lengths ahead of its hip
+    # blending
+    blend_s: float = 0.20  # time to blend between foot-down and knee-down (s)
+
+
+@dataclass
+class _Foot:
+    x: float = 0.0
+    z: float = 0.0
+    yaw: float = 0.0
+    swing: bool = False
+    t0: float = 0.0
+    dur: float = 0.4
+    sx: float = 0.0
+    sz: float = 0.0
+    syaw: float = 0.0
+    height: float = 0.0
+    fixed: tuple[float, float, float] | None = None  # fixed swing target (x, z, yaw), else neutral
+    down: bool = False  # knee-down state
+    w: float = 0.0  # kneel weight (linear ramp; smoothstep applied on output)
+
+
+@dataclass
+class _Avatar:
+    started: bool = False
+    t: float = 0.0
+    px: float = 0.0
+    pz: float = 0.0
+    vx: float = 0.0
+    vz: float = 0.0
+    feet: tuple[_Foot, _Foot] = field(default_factory=lambda: (_Foot(), _Foot()))
+    style: int = int(KneelStyle.MEDICAL)
+    low_h: float = 0.0
+    lying: bool = False
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def _smooth(s: float) -> float:
+    s = min(max(s, 0.0), 1.0)
+    return s * s * (3.0 - 2.0 * s)
+
+
+class _Rules:
+    """The per-avatar state machine: pure Python scalars, one tick at a time."""
+
+    def __init__(self, geom: LegGeometry, p: NaturalLegParams) -> None:
+        self.p = p
+        dims = LegDims(geom)
+        self.dims = dims
+        self.u = [float(x) for x in dims.thigh_len]
+        self.lo = [float(x) for x in dims.shank_len]
+        self.leg_len = [self.u[k] + self.lo[k] for k in range(2)]
+        h2b = dims.hip_to_ball_rest
+        side = (1.0, -1.0)
+        self.stance = [(float(h2b[k, 0]) + side[k] * p.stance_width_m, float(h2b[k, 2]) + p.stance_forward_m)
+                       for k in range(2)]
+        self.a2b = [tuple(float(c) for c in geom.ankle_to_ball[k]) for k in range(2)]
+        self.out = [math.radians(p.foot_out_deg) * side[k] for k in range(2)]
+        self.kout = [math.radians(p.knee_out_deg) * side[k] for k in range(2)]
+        self.stand_h = geom.standing_hip_height
+        self.kneel_h = min(self.u) + p.knee_contact_m + p.kneel_margin_m
+        self.lie_cos = math.cos(math.radians(p.lie_tilt_deg))
+        self.lie_exit_cos = math.cos(math.radians(p.lie_exit_tilt_deg))
+        self.turn = math.radians(p.step_turn_deg)
+
+    # -- geometry helpers (scalar)
+    def _neutral(self, k: int, hip, yaw: float, vx: float, vz: float, ahead_s: float) -> tuple[float, float, float]:
+        c, s = math.cos(yaw), math.sin(yaw)
+        lx, lz = self.stance[k]
+        x = hip[0] + c * lx + s * lz
+        z = hip[2] - s * lx + c * lz
+        dx, dz = vx * ahead_s, vz * ahead_s
+        d = math.hypot(dx, dz)
+        cap = self.p.land_ahead_max_m
+        if d > cap:
+            dx, dz = dx * cap / d, dz * cap / d
+        return x + dx, z + dz, _wrap(yaw + self.out[k])
+
+    def _ankle(self, k: int, f: _Foot, floor_y: float) -> tuple[float, float, float]:
+        ax, ay, az = self.a2b[k]
+        c, s = math.cos(f.yaw), math.sin(f.yaw)
+        return f.x - (c * ax + s * az), floor_y + self.dims.ball_height - ay, f.z - (-s * ax + c * az)
+
+    def _knee_height(self, k: int, hip, f: _Foot, floor_y: float) -> float:
+        """Height of the crouch-IK knee (flat foot) for a planted foot."""
+        ax, ay, az = self._ankle(k, f, floor_y)
+        ex, ey, ez = ax - hip[0], ay - hip[1], az - hip[2]
+        d0 = math.sqrt(ex * ex + ey * ey + ez * ez)
+        u, lo = self.u[k], self.lo[k]
+        d = min(max(d0, abs(u - lo) + 1e-6), u + lo - 1e-6)
+        if d0 < 1e-9:
+            return hip[1]
+        ex, ey, ez = ex / d0, ey / d0, ez / d0
+        a = (u * u - lo * lo + d * d) / (2 * d)
+        h = math.sqrt(max(u * u - a * a, 0.0))
+        ky = f.yaw + self.kout[k]
+        px, pz = math.sin(ky), math.cos(ky)
+        dot = px * ex + pz * ez
+        nx, ny, nz = px - dot * ex, -dot * ey, pz - dot * ez
+        nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+        if nn < 1e-9:
+            return hip[1] + a * ey
+        return hip[1] + a * ey + h * ny / nn
+
+    def _plant_neutral(self, k: int, f: _Foot, hip, yaw: float) -> None:
+        f.x, f.z, f.yaw = self._neutral(k, hip, yaw, 0.0, 0.0, 0.0)
+        f.swing = False
+        f.fixed = None
+
+    def _start_swing(self, f: _Foot, t: float, speed: float, fixed=None) -> None:
+        p = self.p
+        f.swing = True
+        f.t0 = t
+        f.dur = max(p.swing_min_s, p.swing_s - p.swing_s_per_m_s * speed)
+        f.sx, f.sz, f.syaw = f.x, f.z, f.yaw
+        f.height = p.lift_m + p.lift_per_m_s * speed
+        f.fixed = fixed
+
+    # -- one tick
+    def tick(self, st: _Avatar, t: float, root_x: float, root_z: float, hips, yaw: float, up_cos: float,
+             floor_y: float, ctx: int) -> tuple[list[float], int, int]:
+        """Advance one avatar to time t; returns (targets: bx, bz, lift, yaw, knee_yaw, kneel for
+        each leg (12 floats), posture, kneel style)."""
+        p = self.p
+        hip_h = 0.5 * (hips[0][1] + hips[1][1]) - floor_y
+        if not st.started:
+            st.started = True
+            st.t, st.px, st.pz, st.vx, st.vz = t, root_x, root_z, 0.0, 0.0
+            st.low_h = hip_h
+            for k, f in enumerate(st.feet):
+                self._plant_neutral(k, f, hips[k], yaw)
+            dt = 0.0
+            first = True
+        else:
+            dt = t - st.t
+            first = False
+            if not (dt > 0.0) or not math.isfinite(dt):
+                dt = 0.0
+            else:
+                a = 1.0 - math.exp(-dt / max(p.velocity_tau_s, 1e-6))
+                st.vx += a * ((root_x - st.px) / dt - st.vx)
+                st.vz += a * ((root_z - st.pz) / dt - st.vz)
+                st.t, st.px, st.pz = t, root_x, root_z
+        speed = math.hypot(st.vx, st.vz)
+        feet = st.feet
+
+        # --- kneeling: enter / leave
+        can_kneel = hip_h < self.kneel_h
+        lying = up_cos < self.lie_cos
+        upright = up_cos > self.lie_exit_cos
+        any_down = feet[0].down or feet[1].down
+        if any_down:
+            if not upright:
+                st.low_h = hip_h
+            else:
+                st.low_h = min(st.low_h, hip_h)
+            if hip_h > self.kneel_h + p.rise_exit_m or (upright and hip_h > st.low_h + p.rise_exit_m):
+                for k, f in enumerate(feet):
+                    if f.down:
+                        f.down = False
+                        self._plant_neutral(k, f, hips[k], yaw)
+                any_down = False
+            elif ctx >= 0 and ctx != st.style and not lying:
+                self._set_style(st, ctx, hips, yaw, t, floor_y)
+            elif lying and not (feet[0].down and feet[1].down):
+                for f in feet:
+                    f.down, f.swing = True, False
+                st.style = int(KneelStyle.MEDICAL)
+        if not any_down and can_kneel:
+            if lying:
+                for f in feet:
+                    f.down, f.swing = True, False
+                st.style = int(KneelStyle.MEDICAL)
+                st.low_h = hip_h
+            elif ctx >= 0:
+                st.low_h = hip_h
+                self._set_style(st, ctx, hips, yaw, t, floor_y)
+        if not lying and ctx < 0 and can_kneel:
+            # the crouch would put a knee into the floor: that knee goes down
+            hit = [not f.down and not f.swing and self._knee_height(k, hips[k], f, floor_y) - floor_y < p.knee_contact_m
+                   for k, f in enumerate(feet)]
+            if hit[0] or hit[1]:
+                if not (feet[0].down or feet[1].down):
+                    st.low_h = hip_h
+                for k, f in enumerate(feet):
+                    if hit[k]:
+                        f.down = True
+                st.style = int(KneelStyle.MEDICAL if feet[0].down and feet[1].down else KneelStyle.FIRING)
+        any_down = feet[0].down or feet[1].down
+
+        # --- stepping
+        self._step(st, t, hips, yaw, hip_h, speed, floor_y, any_down)
+
+        # --- outputs
+        out: list[float] = []
+        for k, f in enumerate(feet):
+            target = 1.0 if f.down else 0.0
+            if first:
+                f.w = target
+            elif dt > 0.0:
+                rate = dt / max(p.blend_s, 1e-6)
+                f.w = min(f.w + rate, target) if target > f.w else max(f.w - rate, target)
+            if f.swing:
+                s = (t - f.t0) / f.dur
+                if f.fixed is not None:
+                    tx, tz, tyaw = f.fixed
+                else:
+                    tx, tz, tyaw = self._neutral(k, hips[k], yaw, st.vx, st.vz,
+                                                 max(f.dur - (t - f.t0), 0.0) + p.land_lookahead_s)
+                if s >= 1.0:
+                    f.x, f.z, f.yaw, f.swing, f.fixed = tx, tz, tyaw, False, None
+                    bx, bz, fy, lift = tx, tz, tyaw, 0.0
+                else:
+                    e = _smooth(s)
+                    bx = f.sx + (tx - f.sx) * e
+                    bz = f.sz + (tz - f.sz) * e
+                    fy = f.syaw + _wrap(tyaw - f.syaw) * e
+                    lift = f.height * math.sin(math.pi * max(s, 0.0))
+            else:
+                bx, bz, fy, lift = f.x, f.z, f.yaw, 0.0
+            out += [bx, bz, lift, fy, fy + self.kout[k], _smooth(f.w)]
+        if any_down:
+            posture = Posture.KNEE_ON_GROUND
+        elif hip_h < p.crouch_height * self.stand_h:
+            posture = Posture.KNEE_BENDING
+        else:
+            posture = Posture.STANDING
+        return out, int(posture), st.style
+
+    def _set_style(self, st: _Avatar, style: int, hips, yaw: float, t: float, floor_y: float) -> None:
+        """Kneel in the given style: both knees, or the rear foot's knee with the front
+        foot stepping forward."""
+        feet = st.feet
+        st.style = int(style)
+        if style == KneelStyle.MEDICAL:
+            for f in feet:
+                f.down, f.swing = True, False
+            return
+        fx, fz = math.sin(yaw), math.cos(yaw)
+        along = [f.x * fx + f.z * fz for f in feet]
+        rear = 1 if abs(along[0] - along[1]) <= self.p.stagger_m or along[1] < along[0] else 0
+        front = 1 - rear
+        feet[rear].down, feet[rear].swing = True, False
+        ff = feet[front]
+        if ff.down:
+            ff.down = False
+            self._plant_neutral(front, ff, hips[front], yaw)
+        ahead = (ff.x - hips[front][0]) * fx + (ff.z - hips[front][2]) * fz
+        want = self.p.firing_front * self.u[front]
+        if ahead < 0.5 * want and not ff.swing:
+            nx, nz, nyaw = self._neutral(front, hips[front], yaw, 0.0, 0.0, 0.0)
+            self._start_swing(ff, t, 0.0, (nx + fx * want, nz + fz * want, nyaw))
+
+    def _step(self, st: _Avatar, t: float, hips, yaw: float, hip_h: float, speed: float, floor_y: float,
+              any_down: bool) -> None:
+        p = self.p
+        feet = st.feet
+        if any_down or feet[0].swing or feet[1].swing:
+            return
+        standing = hip_h >= p.step_min_height * self.stand_h
+        best, best_score = -1, 1.0
+        for k, f in enumerate(feet):
+            nx, nz, nyaw = self._neutral(k, hips[k], yaw, st.vx, st.vz, 0.0)
+            score = 0.0
+            if standing:
+                score = max(math.hypot(f.x - nx, f.z - nz) / p.step_trigger_m,
+                            abs(_wrap(f.yaw - nyaw)) / max(self.turn, 1e-6))
+            ax, ay, az = self._ankle(k, f, floor_y)
+            reach = math.dist((ax, ay, az), hips[k]) / (p.overstretch * self.leg_len[k])
+            if reach > 1.0:
+                score = max(score, 1.0 + reach)
+            if score > best_score:
+                best, best_score = k, score
+        if best >= 0:
+            self._start_swing(feet[best], t, speed)
 
 
 @dataclass
@@ -28,29 +384,59 @@ class NaturalLegs:
     params: NaturalLegParams = field(default_factory=NaturalLegParams)
 
     def __post_init__(self) -> None:
-        self._paper = PaperLegs(self.geom)
+        self._rules = _Rules(self.geom, self.params)
+        self._state: list[_Avatar] = []
 
     def reset(self, n: int) -> None:
-        self._paper.reset(n)
+        self._state = [_Avatar() for _ in range(n)]
+
+    def _inputs(self, root_rot: np.ndarray, root_pos: np.ndarray):
+        hips = hips_world(self.geom, root_rot, root_pos)
+        yaw, _, _ = body_frame(root_rot)
+        return hips.tolist(), yaw.tolist(), root_rot[:, 1, 1].tolist(), root_pos[:, [0, 2]].tolist()
+
+    def _targets(self, rows: np.ndarray) -> LegTargets:
+        r = rows.reshape(-1, 2, 6)
+        return LegTargets(r[..., :2].copy(), r[..., 2].copy(), r[..., 3].copy(), r[..., 4].copy(), r[..., 5].copy())
 
     def solve(self, root_rot: np.ndarray, root_pos: np.ndarray, floor_y: float, t_s: np.ndarray,
               kneel_style: np.ndarray) -> tuple[LegSolution, np.ndarray, np.ndarray]:
         """One tick for B avatars. root_rot (B, 3, 3), root_pos (B, 3): the pelvis segment
         from its sensor; t_s (B,) sample times (s); kneel_style (B,) the KneelStyle the
         context asks for (-1: none given). Returns (solution, posture (B,), kneel style (B,))."""
-        sol = self._paper.solve(root_rot, root_pos, floor_y)
-        return sol, self._paper.state.posture.copy(), np.full(len(root_pos), KneelStyle.MEDICAL)
+        b = len(root_pos)
+        if len(self._state) != b:
+            self.reset(b)
+        hips, yaw, upc, rxz = self._inputs(root_rot, root_pos)
+        t_l = np.asarray(t_s, dtype=float).tolist()
+        ctx = np.asarray(kneel_style).tolist()
+        rows = np.empty((b, 12))
+        posture = np.empty(b, dtype=np.int64)
+        style = np.empty(b, dtype=np.int64)
+        for i in range(b):
+            out, posture[i], style[i] = self._rules.tick(self._state[i], t_l[i], rxz[i][0], rxz[i][1], hips[i],
+                                                         yaw[i], upc[i], floor_y, int(ctx[i]))
+            rows[i] = out
+        sol = solve_targets(self._rules.dims, root_rot, root_pos, floor_y, self._targets(rows), self.params)
+        return sol, posture, style
 
     def solve_sequence(self, root_rot: np.ndarray, root_pos: np.ndarray, floor_y: float, t_s: np.ndarray,
                        kneel_style: np.ndarray) -> tuple[LegSolution, np.ndarray, np.ndarray]:
         """F consecutive frames of one avatar from a fresh state: the same result as F calls
-        of :meth:`solve` (vectorize where it pays)."""
+        of :meth:`solve`. The state machine runs frame by frame on Python scalars; the
+        geometry runs once over all frames."""
         self.reset(1)
-        sols, postures, styles = [], [], []
-        for i in range(len(root_pos)):
-            s, p, k = self.solve(root_rot[i:i + 1], root_pos[i:i + 1], floor_y, t_s[i:i + 1], kneel_style[i:i + 1])
-            sols.append(s)
-            postures.append(p)
-            styles.append(k)
-        sol = LegSolution(*(np.concatenate([getattr(s, f) for s in sols]) for f in LegSolution.__dataclass_fields__))
-        return sol, np.concatenate(postures), np.concatenate(styles)
+        n = len(root_pos)
+        hips, yaw, upc, rxz = self._inputs(root_rot, root_pos)
+        t_l = np.asarray(t_s, dtype=float).tolist()
+        ctx = np.asarray(kneel_style).tolist()
+        rows = [None] * n
+        posture = np.empty(n, dtype=np.int64)
+        style = np.empty(n, dtype=np.int64)
+        st, tick = self._state[0], self._rules.tick
+        for i in range(n):
+            rows[i], posture[i], style[i] = tick(st, t_l[i], rxz[i][0], rxz[i][1], hips[i], yaw[i], upc[i],
+                                                 floor_y, int(ctx[i]))
+        sol = solve_targets(self._rules.dims, root_rot, root_pos, floor_y,
+                            self._targets(np.asarray(rows, dtype=float).reshape(n, 12)), self.params)
+        return sol, posture, style
