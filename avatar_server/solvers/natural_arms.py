@@ -16,30 +16,36 @@ the vt1 frame: ``height`` (+up), ``forward`` (+Z) and ``lateral`` (+outwards).
 2. **Elbow flexion** from the law of cosines (``chains.hinge_angle_for_reach``);
    out of reach the arm is as straight as the bones allow and points at the target.
 3. **Swivel**: the elbow's direction e (perpendicular to the shoulder-wrist axis n)
-   is an angle phi in a reference frame (u, v) about n. The frame is the
-   parallel transport of a fixed frame at a pole direction p along the great
-   circle from p to n; it is smooth for every n except n = -p, the one
-   *singular direction*, which we put at ``singular_dir`` (pointing from the
-   shoulder medially and down into the chest: there the wrist would be inside
-   the ribcage at every distance from the shoulder). A continuous tangent frame on
+   is an angle phi in a reference frame (u, v) about n. The frame is the parallel
+   transport, along the great circle from a pole to n, of a fixed frame at the pole;
+   it is smooth for every n except the one *singular direction* n = -pole, which
+   we put at ``singular_dir`` = up-and-back (60 degrees behind vertical): the wrist
+   behind and above the shoulder, beyond the shoulder's extension range from below
+   and about 30 degrees past full flexion from above. A continuous tangent frame on
    the whole sphere cannot exist (hairy ball theorem); a blend of "down" and
    "back/out" has two singular directions, both reachable (arm down-back-out and
-   up-forward-across), so we use the transport, whose single singular direction
-   is inside the body. phi = ``swivel_deg`` + ``swivel_height_deg`` x height +
-   ``swivel_forward_deg`` x forward + ``swivel_lateral_deg`` x lateral, clipped to
-   [``swivel_min_deg``, ``swivel_max_deg``]; phi = 0 is the elbow straight down
-   for an arm reaching forward (see ``reference_frame``). Positive phi = elbow
-   out/up.
-   The forearm's roll: the back-of-hand normal h says how the user turned the
-   forearm; the elbow direction that needs no pronation at the wrist is
-   e_roll = h x n (|e_roll| <= 1). e = normalize(e_pos + ``roll_weight`` x e_roll)
-   with ``roll_weight`` < 1, so the sum never vanishes: continuous.
-4. **Torso**: an elliptic capsule around the vt1 ... vl5 chain (semi-axes
-   ``torso_half_width`` x shoulder half-width sideways, ``torso_half_depth`` x it
-   front-to-back, widened by ``torso_margin_m`` for the arm's own flesh). When the
-   elbow or the forearm's middle would be inside, e is pushed along the capsule's
-   outward normal, in proportion to the depth (``avoid_steps`` smooth steps), so
-   the elbow slides out continuously.
+   up-forward-across), so we use the transport, whose single singular direction is
+   outside the shoulder's range. Of the singular directions tried (into the chest,
+   straight medial, straight back, up-back, ...) up-back also gives the most
+   natural frame: the best constant phi in it is within 0.2 cm of the
+   feature rule below (benchmarks/elbow_study.py).
+   phi = ``swivel_deg`` + ``swivel_height_deg`` x height + ``swivel_forward_deg`` x
+   forward + ``swivel_lateral_deg`` x lateral, clipped to [``swivel_min_deg``,
+   ``swivel_max_deg``]; phi = 0 is the elbow straight down for an arm reaching
+   forward (``reference_frame``), positive = out. The frame itself raises the elbow
+   with the hand (the fitted height term is ~0).
+   Forearm roll: the back-of-hand normal h says how the user turned the forearm;
+   the elbow direction that needs no pronation at the wrist is e_roll = h x n
+   (|e_roll| <= 1). e = normalize(e_pos + ``roll_weight`` x e_roll) with
+   ``roll_weight`` < 1, so the sum never vanishes: continuous (a hand turned
+   against the elbow can turn it up to 1 / (1 - roll_weight) times faster).
+4. **Torso**: an elliptic capsule around the vt4 ... vl5 chain moved
+   ``torso_forward`` x shoulder half-width forward, semi-axes ``torso_half_width``
+   x shoulder half-width (sideways, up/down) and ``torso_half_depth`` x it (front to
+   back), widened by ``torso_margin_m`` for the arm's flesh. When the elbow or the
+   forearm's middle would be inside, e is pushed along the capsule's outward normals
+   (at that point and at the elbow circle's centre) in proportion to the depth, in
+   ``avoid_steps`` steps, fading as the arm straightens: smooth in the input.
 5. The shoulder's local rotation takes the bent arm's wrist onto n and its hinge
    axis onto n x e; the wrist joint takes the rotation that gives the hand the
    sensor's orientation exactly.
@@ -48,6 +54,7 @@ the vt1 frame: ``height`` (+up), ``forward`` (+Z) and ``lateral`` (+outwards).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -56,7 +63,8 @@ from .arms import ELBOW_SIGN, ArmGeometry, shoulder_position
 from .chains import bone_end, hinge, hinge_angle_for_reach
 
 MIRROR = np.array([-1.0, 1.0, 1.0])
-AVOID_GAIN = 4.0  # elbow-direction push per unit of penetration (one step)
+AVOID_GAIN = 2.0  # elbow-direction push per unit of penetration (one step)
+AVOID_RADIUS_M = 0.03  # elbow-circle radius at which the push is half strength
 
 
 @dataclass(frozen=True)
@@ -83,9 +91,10 @@ class NaturalArmParams:
     roll_weight: float = 0.85
     # torso
     torso_half_width: float = 0.75
-    torso_half_depth: float = 0.6
+    torso_half_depth: float = 0.5
+    torso_forward: float = 0.25
     torso_margin_m: float = 0.03
-    avoid_steps: int = 3
+    avoid_steps: int = 4
 
 
 def smoothstep(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -124,11 +133,27 @@ def clavicle_rotation(geom: ArmGeometry, q: np.ndarray, p: NaturalArmParams) -> 
     return axis_rotation("y", -geom.outward * prot) @ axis_rotation("z", geom.outward * elev)
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over (..., 3) (np.cross costs ~10x more on small batches)."""
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+
+
+@lru_cache(maxsize=16)
+def _pole_frame(singular_dir: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The pole (-singular_dir) and the reference direction there: the transport of
+    "down" from "forward" (well defined: the pole is not straight back)."""
+    pole = -normalize(np.asarray(singular_dir, dtype=float))
+    u_pole = transport(np.array([0.0, 0.0, 1.0]), pole[None], np.array([0.0, -1.0, 0.0]))[0]
+    return pole, normalize(u_pole - (u_pole @ pole) * pole)
+
+
 def transport(p: np.ndarray, n: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate v (3,) by the smallest rotation taking unit p (3,) onto unit n (B, 3)."""
     c = n @ p
-    k = np.cross(p, n)
-    return v * c[:, None] + np.cross(k, v) + k * ((k @ v) / np.maximum(1.0 + c, 1e-9))[:, None]
+    k = cross(p, n)
+    return v * c[:, None] + cross(k, v) + k * ((k @ v) / np.maximum(1.0 + c, 1e-9))[:, None]
 
 
 def reference_frame(n: np.ndarray, p: NaturalArmParams) -> tuple[np.ndarray, np.ndarray]:
@@ -137,15 +162,10 @@ def reference_frame(n: np.ndarray, p: NaturalArmParams) -> tuple[np.ndarray, np.
     u is the transport, from the pole (-singular_dir) to n, of the direction that is
     "down" for an arm reaching straight forward; v = n x u. Smooth except at
     n = singular_dir."""
-    pole = -normalize(np.asarray(p.singular_dir, dtype=float))
-    fwd = np.array([0.0, 0.0, 1.0])
-    down = np.array([0.0, -1.0, 0.0])
-    # u at the pole: the transport of "down" from forward to the pole (well defined: pole != -fwd)
-    u_pole = transport(fwd, pole[None], down)[0]
-    u_pole = normalize(u_pole - (u_pole @ pole) * pole)
+    pole, u_pole = _pole_frame(tuple(p.singular_dir))
     u = normalize(transport(pole, n, u_pole))
     u = normalize(u - np.sum(u * n, axis=-1, keepdims=True) * n)
-    return u, np.cross(n, u)
+    return u, cross(n, u)
 
 
 def swivel_angle(q: np.ndarray, p: NaturalArmParams) -> np.ndarray:
@@ -160,7 +180,7 @@ def elbow_direction(n: np.ndarray, q: np.ndarray, back_of_hand: np.ndarray, p: N
     phi = swivel_angle(q, p)
     e = np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v
     if p.roll_weight:
-        e = e + p.roll_weight * np.cross(back_of_hand, n)
+        e = e + p.roll_weight * cross(back_of_hand, n)
     e = e - np.sum(e * n, axis=-1, keepdims=True) * n
     return normalize(e)
 
@@ -179,11 +199,11 @@ def torso_shape(geom: ArmGeometry, p: NaturalArmParams) -> Torso:
     skel = geom.skeleton
     rest = skel.rest_positions_m
     vt1 = rest[skel.index("vt1")]
-    names = ("vt1", "vt6", "vt12", "vl5")
-    pts = [rest[skel.index(nm)] - vt1 for nm in names]
-    hips = 0.5 * (rest[skel.index("l_hip")] + rest[skel.index("r_hip")]) - vt1
-    pts.append(hips)
     half = abs(rest[geom.joints[2], 0] - vt1[0])  # half the shoulder width
+    # the chest's centre line: the spine moved forward (the ribcage is in front of the
+    # vertebral bodies), from mid-chest (below the neck) down to the lumbar spine
+    names = ("vt4", "vt8", "vt12", "vl5")
+    pts = [rest[skel.index(nm)] - vt1 + np.array([0.0, 0.0, p.torso_forward * half]) for nm in names]
     return Torso(np.array(pts), p.torso_half_width * half + p.torso_margin_m,
                  p.torso_half_depth * half + p.torso_margin_m)
 
@@ -192,31 +212,32 @@ def torso_depth(torso: Torso, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Penetration (>0 inside, in units of the semi-axes) of points x (B, 3) into the
     capsule, and the outward normal (B, 3) there."""
     scale = np.array([1.0 / torso.half_width, 1.0 / torso.half_width, 1.0 / torso.half_depth])
-    best_d = np.full(len(x), np.inf)
-    best_v = np.zeros_like(x)
-    for a, b in zip(torso.points[:-1], torso.points[1:], strict=True):
-        # nearest point of the segment in the scaled x/z, measured along its own length
-        ab = b - a
-        t = np.clip(((x - a) @ ab) / (ab @ ab), 0.0, 1.0)
-        v = (x - (a + t[:, None] * ab)) * scale
-        d = np.linalg.norm(v, axis=-1)
-        better = d < best_d
-        best_d = np.where(better, d, best_d)
-        best_v = np.where(better[:, None], v, best_v)
-    normal = normalize(best_v * scale)
-    return 1.0 - best_d, normal
+    a = torso.points[:-1]
+    ab = torso.points[1:] - a
+    rel = x[:, None, :] - a  # (B, S, 3)
+    t = np.clip(np.einsum("bsk,sk->bs", rel, ab) / np.einsum("sk,sk->s", ab, ab), 0.0, 1.0)
+    v = (rel - t[..., None] * ab) * scale
+    d2 = np.einsum("bsk,bsk->bs", v, v)
+    k = np.argmin(d2, axis=1)
+    rows = np.arange(len(x))
+    best = v[rows, k]
+    return 1.0 - np.sqrt(d2[rows, k]), normalize(best * scale)
 
 
 def avoid_torso(torso: Torso, sh: np.ndarray, wrist: np.ndarray, n: np.ndarray, along: np.ndarray,
                 radius: np.ndarray, e: np.ndarray, steps: int) -> np.ndarray:
-    """Push the elbow direction e out of the torso capsule (all left space, vt1 frame)."""
+    """Push the elbow direction e out of the torso capsule (all left space, vt1 frame).
+    The push fades out as the arm straightens (radius -> 0), where turning the elbow
+    about the axis no longer moves it: no fast upper-arm roll for nothing."""
+    b = len(e)
+    fade = (radius / (radius + AVOID_RADIUS_M))[:, None]
+    centre = sh + along[:, None] * n
+    _, away = torso_depth(torso, centre)  # away from the torso, seen from the circle's centre
     for _ in range(steps):
-        elbow = sh + along[:, None] * n + radius[:, None] * e
-        push = np.zeros_like(e)
-        for x in (elbow, 0.5 * (elbow + wrist)):
-            depth, normal = torso_depth(torso, x)
-            push += np.maximum(depth, 0.0)[:, None] * normal * AVOID_GAIN
-        e = e + push
+        elbow = centre + radius[:, None] * e
+        depth, normal = torso_depth(torso, np.concatenate([elbow, 0.5 * (elbow + wrist)]))
+        push = np.maximum(depth, 0.0)[:, None] * (normal + np.concatenate([away, away]))
+        e = e + (AVOID_GAIN * fade) * (push[:b] + push[b:])
         e = normalize(e - np.sum(e * n, axis=-1, keepdims=True) * n)
     return e
 
@@ -257,9 +278,10 @@ def solve_arm_natural(
                         n, along, radius, e, p.avoid_steps)
     # back to the real side; then into the shoulder's parent (acromioclavicular) frame
     n_p = np.einsum("bji,bj->bi", clav, n * m)
-    b_p = np.einsum("bji,bj->bi", clav, np.cross(n, e) * geom.outward * m)
+    b_p = np.einsum("bji,bj->bi", clav, cross(n, e) * geom.outward * m)
     x_axis = np.array([1.0, 0.0, 0.0])
-    shoulder_local = frame_from_axes(b_p, n_p) @ np.swapaxes(frame_from_axes(np.broadcast_to(x_axis, w0.shape), w0), -1, -2)
+    bent = frame_from_axes(np.broadcast_to(x_axis, w0.shape), w0)  # the bent arm's hinge and axis
+    shoulder_local = frame_from_axes(b_p, n_p) @ np.swapaxes(bent, -1, -2)
     elbow_local = hinge(flex, ELBOW_SIGN)
     sc, _, shj, el, wj = geom.joints
     local_rot[:, sc] = clav
