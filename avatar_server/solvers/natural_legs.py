@@ -14,23 +14,28 @@ The rules (parameters: :class:`NaturalLegParams`; what each bought: docs/solvers
   ``stance_forward_m``, ``stance_width_m``), turned with the body's heading (toes out by
   ``foot_out_deg``), shifted by the pelvis's smoothed horizontal velocity (time constant
   ``velocity_tau_s``) times ``land_lookahead_s``, at most ``land_ahead_max_m``.
-- **Stepping** (standing only: hips above ``step_min_height`` of their standing height,
-  or a leg overstretched): a step starts when a planted ball is more than
-  ``step_trigger_m`` from its neutral place (taken without look-ahead), or its heading
-  is more than ``step_turn_deg`` off, or the leg is stretched beyond ``overstretch``
-  of its length. One foot at a time: the one furthest off. The swing lasts
+- **Stepping** (standing only: hips above ``step_min_height`` of their standing height and
+  not going down faster than ``step_max_drop_m_s``; or a leg overstretched beyond
+  ``overstretch`` of the straight leg): above ``gait_speed_m_s`` a foot lifts only while
+  the pelvis's sideways sway (fast minus slow velocity, ``sway_fast_tau_s``,
+  ``sway_slow_tau_s``) moves away from it, which makes the feet alternate with the gait.
+  A step starts when a planted ball is more than ``step_trigger_m`` from its neutral
+  place (taken without look-ahead), or its heading is more than ``step_turn_deg`` off.
+  One foot at a time: the one furthest off. The swing lasts
   ``swing_s`` minus ``swing_s_per_m_s`` per m/s of pelvis speed (at least
   ``swing_min_s``), follows a smooth arc ``lift_m`` + ``lift_per_m_s`` x speed high, and
   lands on the neutral place predicted for the landing time (re-predicted every tick).
 - **Crouch**: the feet stay planted and the knees bend by IK towards the feet's
   direction (``knee_out_deg`` outwards); the feet stay flat until the ankle's
-  dorsiflexion reaches ``dorsi_max_deg``, then the heel rises about the ball.
+  dorsiflexion reaches ``dorsi_max_deg``, then the heel rises about the ball (also when
+  the leg cannot reach the flat foot: toe-off), at most ``heel_pitch_max_deg``.
 - **Knee down** (a leg's kneel weight 1): the knee rests on the floor
   (``knee_contact_m``) a thigh's length from the hip, the shank lies back along the
   floor, toes tucked (``kneel_toe_pitch_deg``). Entered when the hips are low enough for
   a knee to reach the floor (within ``kneel_margin_m``) and either the context asks for
   a kneel, or the pelvis is tilted beyond ``lie_tilt_deg`` (lying, crawling), or the
-  crouch IK would put a knee into the floor. Left when the hips rise more than
+  crouch IK would put a knee into the floor with the hip at least ``kneel_hip_ahead_m``
+  in front of that ankle (a squat or a sit has the hips behind the feet). Left when the hips rise more than
   ``rise_exit_m`` above their lowest since the pelvis came upright (below
   ``lie_exit_tilt_deg``), or get too high for the knees to reach the floor.
 - **Kneel style**: the context's (MEDICAL: both knees; FIRING: one knee, the rear
@@ -71,14 +76,19 @@ class NaturalLegParams:
     knee_out_deg: float = 5.0  # knees point this much outward of the foot's heading (deg)
     # velocity prediction
     velocity_tau_s: float = 0.10  # time constant of the smoothed pelvis velocity (s)
-    land_lookahead_s: float = 0.30  # a step lands where the pelvis velocity carries neutral this long ahead (s)
+    land_lookahead_s: float = 0.15  # a step lands where the pelvis velocity carries neutral this long ahead (s)
     land_ahead_max_m: float = 0.35  # at most this far ahead (m)
+    # gait phase from the pelvis's sideways sway
+    gait_speed_m_s: float = 0.4  # above this pelvis speed a foot lifts only as the sway moves away from it
+    sway_fast_tau_s: float = 0.05  # time constant of the fast pelvis velocity (s)
+    sway_slow_tau_s: float = 0.50  # ... and of the slow one; sway velocity = fast - slow
     # stepping
-    step_trigger_m: float = 0.15  # planted ball this far from neutral starts a step (m)
+    step_trigger_m: float = 0.20  # planted ball this far from neutral starts a step (m)
     step_turn_deg: float = 30.0  # planted heading this far off the body's starts a step (deg)
-    overstretch: float = 0.98  # hip-ankle distance beyond this fraction of the leg length starts a step
+    overstretch: float = 1.05  # hip to flat-foot ankle beyond this fraction of the straight leg starts a step
     step_min_height: float = 0.70  # no new steps with the hips below this fraction of standing height
-    swing_s: float = 0.40  # swing duration when slow (s)
+    step_max_drop_m_s: float = 0.25  # ... nor while the hips go down faster than this (sitting, crouching) (m/s)
+    swing_s: float = 0.35  # swing duration when slow (s)
     swing_s_per_m_s: float = 0.06  # swing shortens by this per m/s of pelvis speed (s per m/s)
     swing_min_s: float = 0.20  # shortest swing (s)
     lift_m: float = 0.04  # swing arc height when slow (m)
@@ -90,9 +100,10 @@ class NaturalLegParams:
     # kneeling
     knee_contact_m: float = 0.05  # knee joint centre height when the knee is on the floor (m)
     kneel_margin_m: float = 0.05  # a knee can go down when the hips are within thigh + contact + this (m)
+    kneel_hip_ahead_m: float = 0.10  # no context: a knee is forced down only with its hip this far before the ankle (m)
     rise_exit_m: float = 0.06  # hips rising this much above their kneeling low leave the kneel (m)
-    lie_tilt_deg: float = 50.0  # pelvis tilted beyond this with low hips: lying or crawling (deg)
-    lie_exit_tilt_deg: float = 35.0  # tilt below which the hips count as upright again (deg)
+    lie_tilt_deg: float = 60.0  # pelvis tilted beyond this with low hips: lying or crawling (deg)
+    lie_exit_tilt_deg: float = 40.0  # tilt below which the hips count as upright again (deg)
     kneel_toe_pitch_deg: float = 70.0  # foot pitch with the toes tucked under, knee down (deg)
     kneel_knee_forward: float = 0.3  # weight of the body's forward in the kneeling knee's direction
     stagger_m: float = 0.12  # feet staggered more than this (along the heading): the rear knee goes down
@@ -126,6 +137,12 @@ class _Avatar:
     pz: float = 0.0
     vx: float = 0.0
     vz: float = 0.0
+    vy: float = 0.0  # smoothed vertical velocity of the hips
+    hy: float = 0.0
+    fx: float = 0.0  # fast velocity
+    fz: float = 0.0
+    sx: float = 0.0  # slow velocity
+    sz: float = 0.0
     feet: tuple[_Foot, _Foot] = field(default_factory=lambda: (_Foot(), _Foot()))
     style: int = int(KneelStyle.MEDICAL)
     low_h: float = 0.0
@@ -150,7 +167,7 @@ class _Rules:
         self.dims = dims
         self.u = [float(x) for x in dims.thigh_len]
         self.lo = [float(x) for x in dims.shank_len]
-        self.leg_len = [self.u[k] + self.lo[k] for k in range(2)]
+        self.leg_len = [float(x) / 0.995 for x in dims.reach]  # straight (rest) hip-ankle distance
         h2b = dims.hip_to_ball_rest
         side = (1.0, -1.0)
         self.stance = [(float(h2b[k, 0]) + side[k] * p.stance_width_m, float(h2b[k, 2]) + p.stance_forward_m)
@@ -203,6 +220,11 @@ class _Rules:
             return hip[1] + a * ey
         return hip[1] + a * ey + h * ny / nn
 
+    def _hip_ahead(self, k: int, hip, f: _Foot, floor_y: float) -> float:
+        """How far the hip is ahead of the planted ankle along the foot's heading (m)."""
+        ax, _, az = self._ankle(k, f, floor_y)
+        return (hip[0] - ax) * math.sin(f.yaw) + (hip[2] - az) * math.cos(f.yaw)
+
     def _plant_neutral(self, k: int, f: _Foot, hip, yaw: float) -> None:
         f.x, f.z, f.yaw = self._neutral(k, hip, yaw, 0.0, 0.0, 0.0)
         f.swing = False
@@ -227,7 +249,7 @@ class _Rules:
         if not st.started:
             st.started = True
             st.t, st.px, st.pz, st.vx, st.vz = t, root_x, root_z, 0.0, 0.0
-            st.low_h = hip_h
+            st.low_h = st.hy = hip_h
             for k, f in enumerate(st.feet):
                 self._plant_neutral(k, f, hips[k], yaw)
             dt = 0.0
@@ -239,8 +261,17 @@ class _Rules:
                 dt = 0.0
             else:
                 a = 1.0 - math.exp(-dt / max(p.velocity_tau_s, 1e-6))
-                st.vx += a * ((root_x - st.px) / dt - st.vx)
-                st.vz += a * ((root_z - st.pz) / dt - st.vz)
+                ux, uz = (root_x - st.px) / dt, (root_z - st.pz) / dt
+                st.vx += a * (ux - st.vx)
+                st.vz += a * (uz - st.vz)
+                st.vy += a * ((hip_h - st.hy) / dt - st.vy)
+                st.hy = hip_h
+                a = 1.0 - math.exp(-dt / max(p.sway_fast_tau_s, 1e-6))
+                st.fx += a * (ux - st.fx)
+                st.fz += a * (uz - st.fz)
+                a = 1.0 - math.exp(-dt / max(p.sway_slow_tau_s, 1e-6))
+                st.sx += a * (ux - st.sx)
+                st.sz += a * (uz - st.sz)
                 st.t, st.px, st.pz = t, root_x, root_z
         speed = math.hypot(st.vx, st.vz)
         feet = st.feet
@@ -278,7 +309,8 @@ class _Rules:
                 self._set_style(st, ctx, hips, yaw, t, floor_y)
         if not lying and ctx < 0 and can_kneel:
             # the crouch would put a knee into the floor: that knee goes down
-            hit = [not f.down and not f.swing and self._knee_height(k, hips[k], f, floor_y) - floor_y < p.knee_contact_m
+            hit = [not f.down and not f.swing and self._hip_ahead(k, hips[k], f, floor_y) > p.kneel_hip_ahead_m
+                   and self._knee_height(k, hips[k], f, floor_y) - floor_y < p.knee_contact_m
                    for k, f in enumerate(feet)]
             if hit[0] or hit[1]:
                 if not (feet[0].down or feet[1].down):
@@ -358,12 +390,15 @@ class _Rules:
         feet = st.feet
         if any_down or feet[0].swing or feet[1].swing:
             return
-        standing = hip_h >= p.step_min_height * self.stand_h
+        standing = hip_h >= p.step_min_height * self.stand_h and st.vy > -p.step_max_drop_m_s
         best, best_score = -1, 1.0
+        # sideways sway of the pelvis (left of the heading > 0): the weight moves towards that side
+        sway = (st.fx - st.sx) * math.cos(yaw) - (st.fz - st.sz) * math.sin(yaw)
+        gait = speed > p.gait_speed_m_s
         for k, f in enumerate(feet):
             nx, nz, nyaw = self._neutral(k, hips[k], yaw, st.vx, st.vz, 0.0)
             score = 0.0
-            if standing:
+            if standing and not (gait and sway * (1.0 if k == 0 else -1.0) > 0.0):
                 score = max(math.hypot(f.x - nx, f.z - nz) / p.step_trigger_m,
                             abs(_wrap(f.yaw - nyaw)) / max(self.turn, 1e-6))
             ax, ay, az = self._ankle(k, f, floor_y)

@@ -1,0 +1,250 @@
+"""The natural legs: planted feet that step, crouching, context kneels, blended changes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from avatar_server.skeleton import BodyDimensions, build_skeleton
+from avatar_server.solvers.legs import LegGeometry
+from avatar_server.solvers.natural_legs import NaturalLegs
+from avatar_server.solvers.pose import KneelStyle, Posture
+from avatar_server.transforms import axis_rotation
+from tests.solver_helpers import rotation_steps_deg
+
+DT = 1 / 60
+FLOOR = 0.0
+
+
+@pytest.fixture(scope="module")
+def geom():
+    return LegGeometry(build_skeleton(BodyDimensions(height=1.75)))
+
+
+def _root0(geom):
+    return geom.skeleton.offsets_m[0].copy()
+
+
+def _run(geom, pos, yaw=None, ctx=-1, rot=None):
+    n = len(pos)
+    if rot is None:
+        rot = axis_rotation("y", np.zeros(n) if yaw is None else yaw)
+    t = np.arange(n) * DT
+    legs = NaturalLegs(geom)
+    sol, posture, style = legs.solve_sequence(rot, pos, FLOOR, t, np.full(n, ctx))
+    return legs, sol, posture, style, rot, t
+
+
+def _ankles(geom, sol):
+    return sol.knee + np.einsum("nkij,kj->nki", sol.lower_rot, geom.shank)
+
+
+def _planted(sol, tol=1e-9):
+    """(F-1, 2): the ball did not move between frames."""
+    return np.linalg.norm(np.diff(sol.ball, axis=0), axis=-1) < tol
+
+
+def test_standing_still_feet_never_move_and_stay_on_the_floor(geom):
+    pos = np.tile(_root0(geom), (240, 1))
+    _, sol, posture, _, _, _ = _run(geom, pos)
+    assert np.abs(np.diff(sol.ball, axis=0)).max() == 0.0  # skating exactly 0
+    assert np.abs(sol.ball[..., 1] - FLOOR).max() < 1e-3
+    assert np.all(posture == Posture.STANDING)
+    np.testing.assert_allclose(sol.root_pos, pos)  # the root stays on the sensor
+
+
+def test_small_sway_does_not_step(geom):
+    n = 300
+    t = np.arange(n) * DT
+    pos = np.tile(_root0(geom), (n, 1))
+    pos[:, 0] += 0.04 * np.sin(2 * np.pi * 0.5 * t)
+    pos[:, 2] += 0.03 * np.sin(2 * np.pi * 0.3 * t)
+    _, sol, _, _, _, _ = _run(geom, pos)
+    assert np.abs(np.diff(sol.ball, axis=0)).max() < 1e-9  # the IK end of a fixed target (rounding only)
+
+
+def _walk(geom, n=360, speed=1.2):
+    t = np.arange(n) * DT
+    pos = np.tile(_root0(geom), (n, 1))
+    ramp = np.clip(t / 0.5, 0, 1)
+    dist = np.cumsum(speed * ramp) * DT
+    pos[:, 2] += dist
+    pos[:, 1] += 0.01 * np.cos(4 * np.pi * t)  # vertical bob
+    pos[:, 0] += 0.02 * np.sin(2 * np.pi * t)  # sideways sway
+    return pos
+
+
+def test_walking_forward_alternates_steps_planted_feet_fixed_and_keep_up(geom):
+    pos = _walk(geom)
+    _, sol, _, _, _, _ = _run(geom, pos)
+    ankle = _ankles(geom, sol)
+    planted = _planted(sol)
+    # swings: runs of moving frames per foot; feet alternate and never swing together for long
+    moving = ~planted
+    starts = [np.flatnonzero(np.diff(moving[:, k].astype(int)) == 1) for k in range(2)]
+    assert len(starts[0]) >= 3 and len(starts[1]) >= 3
+    order = sorted([(s, k) for k in range(2) for s in starts[k]])
+    alternations = sum(a[1] != b[1] for a, b in zip(order, order[1:], strict=False))
+    assert alternations >= len(order) - 2
+    assert np.mean(moving[:, 0] & moving[:, 1]) < 0.05
+    # a planted foot: its ball lies on the floor, and the foot only rolls about it (toe-off)
+    assert np.mean(planted) > 0.4
+    assert np.abs(sol.ball[1:][planted][:, 1] - FLOOR).max() < 1e-3
+    foot = np.linalg.norm(ankle - sol.ball, axis=-1)
+    assert np.ptp(foot) < 1e-9
+    # never through the floor
+    assert sol.ball[..., 1].min() >= FLOOR - 1e-9
+    assert ankle[..., 1].min() >= FLOOR + 0.02
+    # the feet keep up with the pelvis
+    hip_ankle = np.linalg.norm((sol.hip - ankle)[..., [0, 2]], axis=-1)
+    assert hip_ankle[120:].mean() < 0.3
+    assert hip_ankle.max() < 0.8
+
+
+def test_turning_in_place_steps_to_the_new_heading(geom):
+    n = 240
+    yaw = np.radians(np.clip(np.arange(n) * DT / 1.5, 0, 1) * 90.0)
+    pos = np.tile(_root0(geom), (n, 1))
+    _, sol, _, _, _, _ = _run(geom, pos, yaw=yaw)
+    assert np.any(~_planted(sol))
+    # at the end the feet point roughly along the new heading
+    foot_fwd = sol.lower_rot[-1] @ sol.local[-1, :, 2] @ np.array([0.0, 0.0, 1.0])
+    heading = np.degrees(np.arctan2(foot_fwd[:, 0], foot_fwd[:, 2]))
+    assert np.all(np.abs(heading - 90.0) < 30.0)  # step_turn_deg
+
+
+def test_slow_crouch_keeps_feet_planted_bends_knees_without_pops(geom):
+    n = 300
+    t = np.arange(n) * DT
+    drop = 0.35 * 0.5 * (1 - np.cos(np.pi * np.clip(t / 4.0, 0, 1)))
+    pos = np.tile(_root0(geom), (n, 1))
+    pos[:, 1] -= drop
+    pos[:, 2] -= 0.4 * drop  # hips go back, as in a squat
+    _, sol, posture, _, _, _ = _run(geom, pos)
+    assert np.abs(np.diff(sol.ball, axis=0)).max() < 1e-9
+    flex = np.degrees(np.arccos(np.clip((np.trace(sol.local[:, :, 1], axis1=-2, axis2=-1) - 1) / 2, -1, 1)))
+    assert flex[-1].min() > 60.0 and flex[0].max() < 10.0
+    assert np.all(posture != Posture.KNEE_ON_GROUND)
+    assert posture[-1] == Posture.KNEE_BENDING
+    steps = rotation_steps_deg(sol.local.reshape(n, 12, 3, 3))
+    hip_step = np.abs(np.diff(pos[:, 1]))
+    # per-step rotation change scales with the step of the hips (deg per mm, bounded)
+    assert np.all(steps.max(axis=1) <= 1.0 + 600.0 * hip_step)
+    assert _ankles(geom, sol)[..., 1].min() > FLOOR + 0.02
+    assert sol.knee[..., 1].min() > FLOOR + 0.05
+
+
+def _deep_drop(geom, n=300, depth=0.45):
+    t = np.arange(n) * DT
+    drop = depth * 0.5 * (1 - np.cos(np.pi * np.clip(t / 2.0, 0, 1)))
+    pos = np.tile(_root0(geom), (n, 1))
+    pos[:, 1] -= drop
+    return pos
+
+
+def test_deep_drop_medical_context_puts_both_knees_down(geom):
+    pos = _deep_drop(geom)
+    _, sol, posture, style, _, _ = _run(geom, pos, ctx=int(KneelStyle.MEDICAL))
+    assert posture[-1] == Posture.KNEE_ON_GROUND and style[-1] == KneelStyle.MEDICAL
+    assert np.all(np.abs(sol.knee[-1, :, 1] - (FLOOR + 0.05)) < 0.02)
+    # shanks lie back along the floor behind the knees
+    ankle = _ankles(geom, sol)[-1]
+    assert np.all(ankle[:, 2] < sol.knee[-1, :, 2] - 0.2)
+    assert np.all(ankle[:, 1] < 0.2)
+    np.testing.assert_allclose(sol.root_pos, pos)
+
+
+def test_deep_drop_firing_context_puts_one_knee_down_other_foot_planted(geom):
+    pos = _deep_drop(geom)
+    _, sol, posture, style, _, _ = _run(geom, pos, ctx=int(KneelStyle.FIRING))
+    assert posture[-1] == Posture.KNEE_ON_GROUND and style[-1] == KneelStyle.FIRING
+    knee_y = sol.knee[-1, :, 1]
+    assert knee_y[1] < FLOOR + 0.07  # the right knee by default
+    assert knee_y[0] > FLOOR + 0.25  # the left knee stays up
+    assert abs(sol.ball[-1, 0, 1] - FLOOR) < 1e-3  # its foot is on the floor
+    assert np.linalg.norm(np.diff(sol.ball[-30:, 0], axis=0), axis=-1).max() < 1e-9  # and planted
+    assert sol.ball[-1, 0, 2] > sol.hip[-1, 0, 2] + 0.15  # in front of the hip
+
+
+def test_kneel_blends_without_pops(geom):
+    n = 400
+    t = np.arange(n) * DT
+    drop = 0.45 * np.clip(np.sin(np.pi * t / (n * DT)) * 1.6, 0, 1)  # down, hold, up
+    pos = np.tile(_root0(geom), (n, 1))
+    pos[:, 1] -= drop
+    for ctx in (KneelStyle.MEDICAL, KneelStyle.FIRING):
+        _, sol, posture, _, _, _ = _run(geom, pos, ctx=int(ctx))
+        assert np.any(posture == Posture.KNEE_ON_GROUND) and posture[-1] != Posture.KNEE_ON_GROUND
+        steps = rotation_steps_deg(sol.local.reshape(n, 12, 3, 3))
+        # blended over blend_s = 0.2 s with a smoothstep (peak rate 1.5 / blend_s): a 90 degree
+        # change turns at most 90 * 1.5 * DT / 0.2 = 11.25 degrees per 1/60 s tick, no snap
+        assert steps.max() < 11.5
+        # the ankle swings back behind the knee (about 0.5 m) over blend_s: at most
+        # 0.5 * 1.5 * DT / 0.2 = 6.3 cm per tick
+        assert np.linalg.norm(np.diff(_ankles(geom, sol), axis=0), axis=-1).max() < 0.07
+
+
+def test_sequence_equals_tick_by_tick(geom):
+    rng = np.random.default_rng(5)
+    n = 300
+    pos = _walk(geom, n)
+    pos[150:, 1] -= np.linspace(0, 0.45, n - 150)
+    yaw = np.cumsum(rng.normal(0, 0.01, n))
+    rot = axis_rotation("y", yaw)
+    ctx = np.where(np.arange(n) > 200, int(KneelStyle.FIRING), -1)
+    t = np.arange(n) * DT
+    seq = NaturalLegs(geom)
+    s_sol, s_post, s_style = seq.solve_sequence(rot, pos, FLOOR, t, ctx)
+    tick = NaturalLegs(geom)
+    tick.reset(1)
+    for i in range(n):
+        sol, post, style = tick.solve(rot[i:i + 1], pos[i:i + 1], FLOOR, t[i:i + 1], ctx[i:i + 1])
+        np.testing.assert_allclose(sol.local[0], s_sol.local[i], atol=1e-12)
+        np.testing.assert_allclose(sol.ball[0], s_sol.ball[i], atol=1e-12)
+        assert post[0] == s_post[i] and style[0] == s_style[i]
+
+
+def test_batch_of_avatars_is_independent(geom):
+    n = 120
+    a, b = _walk(geom, n), _deep_drop(geom, n)
+    t = np.arange(n) * DT
+    rot = axis_rotation("y", np.zeros(n))
+    both = NaturalLegs(geom)
+    both.reset(2)
+    ref_a = NaturalLegs(geom).solve_sequence(rot, a, FLOOR, t, np.full(n, -1))[0]
+    ref_b = NaturalLegs(geom).solve_sequence(rot, b, FLOOR, t, np.full(n, int(KneelStyle.MEDICAL)))[0]
+    for i in range(n):
+        sol, _, _ = both.solve(np.stack([rot[i], rot[i]]), np.stack([a[i], b[i]]), FLOOR, np.array([t[i], t[i]]),
+                               np.array([-1, int(KneelStyle.MEDICAL)]))
+        np.testing.assert_allclose(sol.local[0], ref_a.local[i], atol=1e-12)
+        np.testing.assert_allclose(sol.local[1], ref_b.local[i], atol=1e-12)
+
+
+def test_lying_face_down_lays_the_legs_on_the_floor(geom):
+    n = 60
+    rot = axis_rotation("x", np.full(n, np.radians(85.0)))  # face down, head towards +Z
+    pos = np.tile([0.0, 0.12, 0.0], (n, 1))
+    _, sol, posture, _, _, _ = _run(geom, pos, rot=rot)
+    assert np.all(posture == Posture.KNEE_ON_GROUND)
+    assert np.all(sol.knee[:, :, 1] < 0.1) and np.all(sol.knee[:, :, 1] > -0.01)
+    assert np.all(sol.knee[:, :, 2] < -0.25)  # behind the hips
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_pelvis_paths_are_nan_free(geom, seed):
+    rng = np.random.default_rng(seed)
+    n = 400
+    pos = np.cumsum(rng.normal(0, 0.03, (n, 3)), axis=0) + _root0(geom)
+    pos[:, 1] = np.clip(pos[:, 1], -0.1, 1.4)
+    rot = axis_rotation("y", np.cumsum(rng.normal(0, 0.1, n))) @ axis_rotation("x", rng.normal(0, 0.6, n))
+    t = np.cumsum(rng.uniform(0, 2 * DT, n))
+    t[rng.integers(0, n, 10)] = t[0]  # repeated / backwards timestamps
+    ctx = rng.integers(-1, 2, n)
+    legs = NaturalLegs(geom)
+    sol, posture, style = legs.solve_sequence(rot, pos, FLOOR, t, ctx)
+    for f in ("local", "ball", "knee", "thigh_rot", "lower_rot", "hip"):
+        assert np.all(np.isfinite(getattr(sol, f)))
+    assert set(np.unique(posture)) <= {0, 1, 2} and set(np.unique(style)) <= {0, 1}
+    # rotations stay rotations
+    det = np.linalg.det(sol.local)
+    assert np.abs(det - 1).max() < 1e-6
