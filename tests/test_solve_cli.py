@@ -93,3 +93,11 @@ def test_a_missing_sensor_is_a_clear_error(tmp_path, capsys):
     code = main(["solve", str(tmp_path / "three.avrec")])
     err = capsys.readouterr().err
     assert code != 0 and "right_hand" in err
+
+
+def test_evaluate_plot_writes_png(tmp_path, mocap_dev, capsys):
+    pytest.importorskip("matplotlib")
+    clip = mocap_dev / "bandai2_raise-up-left-hand_active_001.bvh"
+    assert main(["evaluate", str(clip), "--plot", str(tmp_path)]) == 0
+    pngs = list(tmp_path.glob("*.png"))
+    assert pngs and pngs[0].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
