@@ -6,7 +6,9 @@ AvatarError
 │   ├── BvhError          a malformed or unsupported BVH file
 │   ├── RetargetError     a BVH whose joints we cannot map to our skeleton
 │   ├── RecordingError    a damaged, truncated or unknown-version recording
-│   └── CsvImportError    a sensor CSV with bad columns or values
+│   ├── CsvImportError    a sensor CSV with bad columns or values
+│   ├── ProtocolError     a malformed or unacceptable wire message (has an error ``code``)
+│   └── DeviceError       a tracker answered its startup commands wrongly or not at all
 └── UsageError            our own misuse: wrong arguments, unknown solver name
 """
 
@@ -33,6 +35,23 @@ class RecordingError(InputError):
 
 class CsvImportError(InputError):
     """A sensor CSV file has missing columns or bad values."""
+
+
+class ProtocolError(InputError):
+    """A wire message (from a client or the server) is malformed or not allowed.
+
+    ``code`` is the protocol error code (``avatar_server.wire.ErrorCode``, an int
+    listed in ``protocol/SPEC.md``) that the server sends back in its error message.
+    """
+
+    def __init__(self, code: int, message: str) -> None:
+        super().__init__(message)
+        self.code = int(code)
+
+
+class DeviceError(InputError):
+    """A tracker did not answer its startup sequence as its protocol says (parsers never raise this:
+    garbage in a data stream is dropped and counted)."""
 
 
 class UsageError(AvatarError, ValueError):

@@ -74,7 +74,7 @@ def _discover(pattern: str) -> list[str]:
 
 PURE_PATTERNS = [
     "transforms", "skeleton", "joints", "calibration", "sensors", "solvers.*", "recording.*",
-    "mocap.*", "evaluation.metrics", "evaluate", "bvh_writer",
+    "mocap.*", "evaluation.metrics", "evaluate", "bvh_writer", "wire.*", "devices.*",
 ]
 PURE_MODULES = [m for pat in PURE_PATTERNS for m in _discover(pat)]
 

@@ -1,0 +1,70 @@
+"""The wire protocol, version 1 (``protocol/SPEC.md``): a pure msgpack codec.
+
+Pure: bytes and arrays in, values out; times are passed in; no asyncio, no
+sockets, no clock. Every malformed input raises
+:class:`avatar_server.errors.ProtocolError` (an ``InputError``) whose ``code``
+is an :class:`ErrorCode` to send back with :func:`error_for`.
+
+Server side (the daemon)::
+
+    enc = StreamEncoder(skeleton, avatar_id)          # one per avatar; reset() or a new one on skeleton change
+    sec = enc.encode(AvatarFrame.from_pose(pose, i, t_sensor_s, t_solve_s,
+                                           sensor_valid, sensor_age_ms))
+    # once per tick, for all clients: sec.key (keyframe bytes), sec.delta (vs frame-1, or None)
+    data = sec.bytes_for(client_last_frame)           # None -> key; frame-1 -> delta;
+                                                      # older -> cached delta from it, or key
+    msg = assemble_frame_message(seq, t_send_s, [data, ...])   # header + concatenation, no re-encoding
+    encode_hello(Hello(server, t_s, (AvatarInfo.from_skeleton(id, name, skel), ...)))
+    encode_event(Event(EventKind.SOURCE_LOST, avatar_id, t_s, sensor=2))
+    encode_error(ErrorCode.BAD_FIELD, "why", request=msg_type)   # or error_for(exc, request)
+    parse_client_message(data, token=config_token) -> Subscribe | SetRate | Context | Calibrate
+
+Client side::
+
+    dec = ClientDecoder()
+    dec.decode(data) -> Hello | FrameMessage | Event | Error
+    # FrameMessage.avatars: AvatarState (root_pos_m, local_quat (J, 4) wxyz, posture, ...);
+    # FrameMessage.resync: avatars whose delta had no base -> send Subscribe again
+    encode_client_message(Subscribe(avatars=None, rate_hz=None))
+
+Modules: :mod:`.quantize` (the lattice, bit packing), :mod:`.messages` (the
+values), :mod:`.codec` (bytes), :mod:`.twin` (JSON twins of the golden vectors).
+"""
+
+from .codec import (
+    ClientDecoder,
+    Section,
+    StreamEncoder,
+    assemble_frame_message,
+    encode_client_message,
+    encode_error,
+    encode_event,
+    encode_hello,
+    error_for,
+    parse_client_message,
+)
+from .messages import (
+    PROTOCOL_VERSION,
+    AvatarFrame,
+    AvatarInfo,
+    AvatarState,
+    Calibrate,
+    Context,
+    Error,
+    ErrorCode,
+    Event,
+    EventKind,
+    FrameMessage,
+    Hello,
+    MsgType,
+    SetRate,
+    Subscribe,
+)
+from .quantize import Quantization
+
+__all__ = [
+    "PROTOCOL_VERSION", "AvatarFrame", "AvatarInfo", "AvatarState", "Calibrate", "ClientDecoder", "Context",
+    "Error", "ErrorCode", "Event", "EventKind", "FrameMessage", "Hello", "MsgType", "Quantization", "Section",
+    "SetRate", "StreamEncoder", "Subscribe", "assemble_frame_message", "encode_client_message", "encode_error",
+    "encode_event", "encode_hello", "error_for", "parse_client_message",
+]
