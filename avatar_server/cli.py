@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from .daemon.cli import add_daemon_commands
 from .errors import AvatarError, UsageError
 from .solvers import DEFAULT_SOLVER, SOLVERS
 
@@ -162,6 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true", help="print one JSON object (docs/evaluation.md)")
     e.add_argument("--plot", metavar="DIR", help="write per-joint-group error over time as PNG into DIR")
     e.set_defaults(func=cmd_evaluate)
+
+    add_daemon_commands(sub)  # serve, record
     return p
 
 

@@ -1,0 +1,200 @@
+"""Fan-out of solved frames to websocket clients, a slow client never hurting the rest.
+
+docs/style.md section 8: one send task per client, each with a *slot* that holds only
+the newest encoded section of each avatar. :meth:`Broadcaster.publish` never awaits: it
+drops the tick's sections into every client's slot (replacing an unsent older one,
+which counts as a drop for that client) and wakes its task. The task takes what the
+slot holds, builds one frame message and awaits the socket; while it waits the slot
+keeps filling, so a stalled client holds at most one frame per avatar and gets fewer
+frames, never a growing buffer, and the others are not slowed.
+
+The codec encodes every avatar frame once, as a keyframe and a delta from the avatar's
+previous frame (:class:`avatar_server.wire.Section`). Each client remembers the last
+frame of each avatar it was sent; ``Section.bytes_for`` then gives it the delta, a
+delta from that older frame (after a drop or a rate skip; built once per section and
+shared), or the keyframe (a new or re-subscribed client, a new stream after a reload
+or recalibration, or a base too old to remember).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+
+from ..wire import Section
+from .metrics import ClientStats, Metrics
+
+log = logging.getLogger("avatar_server.daemon.broadcast")
+
+Assemble = Callable[[int, float, list[bytes]], bytes]
+"""(seq, t_send_s, sections) -> one frame message (the wire codec's assemble_frame_message)."""
+
+
+@dataclass(frozen=True)
+class AvatarFrame:
+    """One avatar's encoded frame of a tick: the wire section (``.avatar_id``,
+    ``.frame``, ``.bytes_for(last_frame)``) and the newest sensor sample's time."""
+
+    section: Section
+    t_sample_s: float
+
+    @property
+    def avatar_id(self) -> int:
+        return self.section.avatar_id
+
+
+@dataclass(frozen=True)
+class Tick:
+    """Everything one solve tick produced, as handed to the broadcaster."""
+
+    seq: int
+    t_send_s: float
+    frames: tuple[AvatarFrame, ...]
+
+
+class Client:
+    """One connected client: its subscription, rate, slot and send task."""
+
+    def __init__(self, client_id: int, send: Callable[[bytes], Awaitable[None]], stats: ClientStats,
+                 *, subscription: frozenset[int] | None = None, rate_hz: float | None = None) -> None:
+        self.id = client_id
+        self._send = send
+        self.stats = stats
+        self.subscription = subscription  # None: every avatar
+        self.rate_hz = rate_hz  # None: every tick
+        self.slot: dict[int, AvatarFrame] = {}
+        self.slot_seq = 0
+        self.slot_t_send_s = 0.0
+        self.sent_frame: dict[int, int] = {}  # avatar -> the frame number last sent
+        self.wake = asyncio.Event()
+        self.task: asyncio.Task | None = None
+        self._next_send_s = 0.0
+        self._pacing = False
+
+    def wants(self, avatar_id: int) -> bool:
+        return self.subscription is None or avatar_id in self.subscription
+
+    def subscribe(self, avatars: frozenset[int] | None) -> None:
+        """Change the subscription; newly added avatars start with a keyframe."""
+        self.subscription = avatars
+        self.sent_frame.clear()  # the protocol: a subscribe forces keyframes
+        for a in list(self.slot):
+            if not self.wants(a):
+                del self.slot[a]
+
+    def offer(self, tick: Tick) -> None:
+        """Put the tick's sections into the slot (never blocks)."""
+        took = False
+        for f in tick.frames:
+            if not self.wants(f.avatar_id):
+                continue
+            if f.avatar_id in self.slot:
+                # The older one was never sent: skipped on purpose while the client's rate
+                # interval runs, else dropped because the client is behind.
+                if self._pacing:
+                    self.stats.rate_skips += 1
+                else:
+                    self.stats.drops += 1
+            self.slot[f.avatar_id] = f
+            took = True
+        if took:
+            self.slot_seq, self.slot_t_send_s = tick.seq, tick.t_send_s
+            self.wake.set()
+
+    def take(self) -> tuple[int, float, list[bytes], float] | None:
+        """Empty the slot into one message's sections: (seq, t_send_s, sections, newest sample time)."""
+        if not self.slot:
+            return None
+        sections = []
+        newest = -float("inf")
+        for aid, f in self.slot.items():
+            sections.append(f.section.bytes_for(self.sent_frame.get(aid)))
+            self.sent_frame[aid] = f.section.frame
+            newest = max(newest, f.t_sample_s)
+        self.slot = {}
+        return self.slot_seq, self.slot_t_send_s, sections, newest
+
+    async def run(self, assemble: Assemble, metrics: Metrics, clock: Callable[[], float]) -> None:
+        """The send task: wait for the slot, honour the rate, send, repeat until cancelled."""
+        while True:
+            await self.wake.wait()
+            self.wake.clear()
+            if self.rate_hz:
+                now = clock()
+                if now < self._next_send_s:
+                    # Sleep out the rate interval; frames offered meanwhile replace each other.
+                    self._pacing = True
+                    try:
+                        await asyncio.sleep(self._next_send_s - now)
+                    finally:
+                        self._pacing = False
+                self._next_send_s = max(self._next_send_s + 1.0 / self.rate_hz, clock())
+            got = self.take()
+            if got is None:
+                continue
+            seq, t_send, sections, newest = got
+            msg = assemble(seq, t_send, sections)
+            await self._send(msg)
+            now = clock()
+            self.stats.frames_sent += 1
+            self.stats.bytes_sent += len(msg)
+            metrics.frames_sent += 1
+            metrics.bytes_sent += len(msg)
+            metrics.latency_s.observe(max(0.0, now - newest))
+
+
+@dataclass
+class Broadcaster:
+    """All connected clients; :meth:`publish` fans a tick out to their slots."""
+
+    assemble: Assemble
+    metrics: Metrics
+    clock: Callable[[], float] = time.monotonic
+    clients: dict[int, Client] = field(default_factory=dict)
+    _next_id: int = 1
+
+    def add(self, send: Callable[[bytes], Awaitable[None]], *, on_error: Callable[[Client, BaseException], None]
+            | None = None) -> Client:
+        """Register a client and start its send task."""
+        cid = self._next_id
+        self._next_id += 1
+        stats = ClientStats()
+        self.metrics.clients[cid] = stats
+        c = Client(cid, send, stats)
+        self.clients[cid] = c
+        c.task = asyncio.get_running_loop().create_task(self._run(c, on_error), name=f"send-{cid}")
+        return c
+
+    async def _run(self, c: Client, on_error) -> None:
+        try:
+            await c.run(self.assemble, self.metrics, self.clock)
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:  # a closed socket ends this client only
+            if on_error is not None:
+                on_error(c, e)
+
+    async def remove(self, c: Client) -> None:
+        self.clients.pop(c.id, None)
+        self.metrics.clients.pop(c.id, None)
+        if c.task is not None and not c.task.done():
+            c.task.cancel()
+            try:
+                await c.task
+            except asyncio.CancelledError:
+                pass
+
+    def publish(self, tick: Tick) -> None:
+        """Offer a tick to every client. Synchronous: a slow client cannot stall it."""
+        for c in self.clients.values():
+            c.offer(tick)
+
+    def forget_avatar(self, avatar_id: int) -> None:
+        """An avatar left the scene or got a new stream: clear it from every slot, so
+        each client's next frame of it is a keyframe."""
+        for c in self.clients.values():
+            c.slot.pop(avatar_id, None)
+            c.sent_frame.pop(avatar_id, None)

@@ -1,0 +1,151 @@
+"""The solve loop: ticks the scene, encodes each avatar once and hands the bytes on.
+
+Each tick (docs/config.md, [tick]): copy the newest sample of every sensor
+(:meth:`Scene.snapshot`, on the event loop's thread), solve every group in one batched
+call and encode every avatar's pose once (on one worker thread, so sockets keep being
+served while numpy runs), then give the :class:`Tick` to the broadcaster. With policy
+"input" a tick starts as soon as new samples arrived, at most ``rate_hz`` times a
+second; with "fixed" it runs on a ``rate_hz`` clock. A tick that cannot start on time
+because the previous solve overran is skipped, never queued.
+
+Control actions (context, calibrate, reload) change solver or encoder state, so they
+run on the loop's thread between solves: :meth:`SolveLoop.control`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+from ..wire import StreamEncoder
+from .broadcast import AvatarFrame, Broadcaster, Tick
+from .codec import encode_solved, new_encoder
+from .config import TickConfig
+from .metrics import Metrics
+from .scene import Avatar, GroupInput, Scene, SolvedAvatar
+
+log = logging.getLogger("avatar_server.daemon.loop")
+
+
+TickObserver = Callable[[Tick, list[SolvedAvatar]], None]
+"""Called after each published tick with what was solved (tests and benchmarks use it)."""
+
+
+class SolveLoop:
+    def __init__(self, scene: Scene, broadcaster: Broadcaster, metrics: Metrics, tick: TickConfig, *,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.scene, self.broadcaster, self.metrics, self.cfg, self.clock = scene, broadcaster, metrics, tick, clock
+        self.encoders: dict[int, StreamEncoder] = {}
+        self.seq = 0
+        self.observers: list[TickObserver] = []
+        self._input = asyncio.Event()
+        self._solving = False
+        self._pending: list[tuple[Callable[[], Any], asyncio.Future]] = []
+        self._executor = ThreadPoolExecutor(1, thread_name_prefix="solve")
+
+    # --- inputs and control ---------------------------------------------------------------
+
+    def notify_input(self) -> None:
+        """A source delivered samples (called by the sample sink)."""
+        self._input.set()
+
+    def new_stream(self, avatar: Avatar) -> None:
+        """Give an avatar a fresh encoder (it joined, or its skeleton changed): clients
+        get a keyframe of it next. Call between solves (inside :meth:`control`)."""
+        self.encoders[avatar.id] = new_encoder(avatar, self.encoders.get(avatar.id))
+        self.broadcaster.forget_avatar(avatar.id)
+
+    def drop_stream(self, avatar_id: int) -> None:
+        self.encoders.pop(avatar_id, None)
+
+    async def control(self, action: Callable[[], Any]) -> Any:
+        """Run action on the loop's thread while no solve is in flight; its result or exception."""
+        if not self._solving:
+            return action()
+        fut = asyncio.get_running_loop().create_future()
+        self._pending.append((action, fut))
+        return await fut
+
+    def _run_pending(self) -> None:
+        pending, self._pending = self._pending, []
+        for action, fut in pending:
+            if fut.done():
+                continue
+            try:
+                fut.set_result(action())
+            except Exception as e:
+                fut.set_exception(e)
+
+    # --- ticking ----------------------------------------------------------------------------
+
+    def _solve_and_encode(self, inputs: list[GroupInput]) -> tuple[list[SolvedAvatar], list[AvatarFrame]]:
+        """The worker thread's part: solve every group, encode every avatar once."""
+        solved = Scene.solve(inputs)
+        t_solve = self.clock()
+        frames = [AvatarFrame(encode_solved(self.encoders[s.avatar.id], s, t_solve), s.t_sample_s) for s in solved]
+        return solved, frames
+
+    async def tick_once(self) -> Tick | None:
+        """Snapshot, solve, encode, publish; None when no group had fresh input."""
+        inputs = self.scene.snapshot()
+        if not inputs:
+            return None
+        for gi in inputs:
+            for a in gi.members:
+                if a.id not in self.encoders:
+                    self.new_stream(a)
+        t0 = time.perf_counter()
+        self._solving = True
+        try:
+            solved, frames = await asyncio.get_running_loop().run_in_executor(
+                self._executor, self._solve_and_encode, inputs)
+            self.metrics.solve_s.observe(time.perf_counter() - t0)
+            self.seq += 1
+            tick = Tick(self.seq, self.clock(), tuple(frames))
+            self.metrics.ticks += 1
+            self.metrics.frames_solved += len(frames)
+            self.broadcaster.publish(tick)
+            for obs in self.observers:
+                obs(tick, solved)
+        finally:
+            # Control actions wait for the tick to be published, so an avatar removed
+            # meanwhile never appears in a frame after its "left" event.
+            self._solving = False
+            self._run_pending()
+        return tick
+
+    async def run(self) -> None:
+        period = 1.0 / self.cfg.rate_hz
+        next_start = self.clock()
+        while True:
+            if self.cfg.policy == "input":
+                await self._input.wait()
+                self._input.clear()
+                wait = next_start - self.clock()
+                if wait > 0:
+                    await asyncio.sleep(wait)
+                next_start = self.clock() + period
+            else:
+                wait = next_start - self.clock()
+                if wait > 0:
+                    await asyncio.sleep(wait)
+                now = self.clock()
+                late = int((now - next_start) // period)
+                if late > 0:
+                    self.metrics.ticks_skipped += late
+                next_start += (late + 1) * period
+            try:
+                await self.tick_once()
+            except asyncio.CancelledError:
+                raise
+            except Exception:
+                # A solver bug must not take the daemon down; it is logged and the loop goes on.
+                log.exception("solve tick failed")
+
+    def close(self) -> None:
+        """Wait for an in-flight solve (at most one tick) and stop the worker thread."""
+        self._executor.shutdown(wait=True, cancel_futures=True)

@@ -1,0 +1,180 @@
+"""Sensor sources: where an avatar's samples come from, and what is due when. Pure.
+
+:func:`load_source` reads a recording or synthesizes a BVH virtual actor into
+:class:`SourceData` (samples sorted by time, plus the body, mounts and floor they
+imply); :class:`ReplayCursor` maps a host-clock time to the samples due by then, with
+rate, loop and seek, and stamps each emitted sample with the host time it was due.
+The asyncio task that runs a cursor in real time is :mod:`.replay`.
+
+Emitted samples carry host monotonic timestamps, so a session recorded while serving
+replays exactly later, and latency is measured from them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..calibration import Mount
+from ..recording.frames import SampleArrays
+from ..sensors import Role, SensorFrames, SensorSample
+from ..skeleton import BodyDimensions
+from .config import SourceConfig
+
+SampleSink = Callable[[list[SensorSample], list[bytes | None]], None]
+"""Receives one batch of samples (all due at the same moment) and their raw device bytes."""
+
+
+@dataclass(frozen=True)
+class SensorDesc:
+    """One sensor of a source: the id its samples carry, its role, a label."""
+
+    id: int
+    role: Role
+    name: str = ""
+
+
+@dataclass
+class SourceData:
+    """A source's samples (sorted by time) and what they imply about the wearer.
+
+    raw: per sample, the device bytes stored with it (or None).
+    period_s: the time from the first sample to the first one of the next loop (the
+    span plus one frame interval, so a loop does not repeat an instant).
+    """
+
+    label: str
+    arrays: SampleArrays
+    raw: list[bytes | None]
+    sensors: tuple[SensorDesc, ...]
+    body: BodyDimensions
+    mounts: dict[Role, Mount] | None
+    calibration: list[SensorSample] | None
+    floor_y_m: float
+    period_s: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        t = self.arrays.t_s
+        if len(t) == 0:
+            raise ValueError(f"{self.label}: the source has no samples")
+        roles = set(self.arrays.role.tolist())
+        missing = [r.label for r in Role if int(r) not in roles]
+        if missing:
+            raise ValueError(f"{self.label}: no samples of the {', '.join(missing)} sensor(s)")
+        uniq = np.unique(t)
+        step = float(np.median(np.diff(uniq))) if len(uniq) > 1 else 1 / 60
+        self.period_s = float(t[-1] - t[0]) + step
+
+
+def _sorted(arrays: SampleArrays, raw: list[bytes | None]) -> tuple[SampleArrays, list[bytes | None]]:
+    order = np.argsort(arrays.t_s, kind="stable")
+    if np.all(order == np.arange(len(order))):
+        return arrays, raw
+    a = SampleArrays(*(getattr(arrays, f)[order] for f in
+                       ("t_s", "sensor_id", "role", "position_m", "orientation_wxyz", "valid", "grip")))
+    return a, [raw[i] for i in order.tolist()]
+
+
+def load_source(cfg: SourceConfig) -> SourceData:
+    """Read the recording or synthesize the BVH actor a source config names.
+
+    Raises the package's InputError subclasses (RecordingError, BvhError, ...) or
+    ValueError for data that cannot drive an avatar.
+    """
+    if cfg.kind == "recording":
+        from ..recording.format import read_recording
+
+        rec = read_recording(cfg.path)
+        h = rec.header
+        arrays, raw = _sorted(rec.arrays, list(rec.raw))
+        sensors = tuple(SensorDesc(s.id, Role(s.role), s.name) for s in h.sensors)
+        return SourceData(str(cfg.path), arrays, raw, sensors, h.body, h.mounts, h.calibration, h.floor_y_m)
+    if cfg.kind == "bvh":
+        from ..mocap.actor import actor_from_clip
+        from ..mocap.bvh import load_bvh
+
+        actor = actor_from_clip(load_bvh(cfg.path, scale_to_m=cfg.bvh_scale), name=cfg.path.stem)
+        arrays = arrays_from_frames(actor.frames)
+        sensors = tuple(SensorDesc(int(r), r, f"virtual {r.label} sensor") for r in Role)
+        return SourceData(str(cfg.path), arrays, [None] * len(arrays), sensors, actor.body, actor.mounts, None,
+                          actor.floor_y_m)
+    raise ValueError(f"source kind {cfg.kind!r} is not supported by this build")
+
+
+def arrays_from_frames(frames: SensorFrames) -> SampleArrays:
+    """F frames of the four sensors as 4F samples (sensor id = role value), time-ordered."""
+    n = len(frames)
+    roles = np.tile(np.arange(4, dtype=np.int8), n)
+    grip = np.full((n, 4), np.nan)
+    grip[:, Role.LEFT_HAND] = frames.grip[:, 0]
+    grip[:, Role.RIGHT_HAND] = frames.grip[:, 1]
+    return SampleArrays(
+        t_s=np.repeat(frames.t_s, 4).astype(np.float64),
+        sensor_id=roles.astype(np.int64),
+        role=roles,
+        position_m=frames.position_m.reshape(n * 4, 3).astype(np.float64),
+        orientation_wxyz=frames.orientation_wxyz.reshape(n * 4, 4).astype(np.float64),
+        valid=frames.valid.reshape(n * 4).astype(bool),
+        grip=grip.reshape(n * 4),
+    )
+
+
+class ReplayCursor:
+    """Which samples of a source are due at a host time, for real-time replay. Pure.
+
+    Playback position p (seconds into the data, from its first sample) is
+    ``seek_s + (host - start_host_s) * rate``; with loop it wraps every ``period_s``.
+    Each emitted sample is a copy stamped with the host time it was due.
+    """
+
+    def __init__(self, data: SourceData, start_host_s: float, *, rate: float = 1.0, loop: bool = True,
+                 seek_s: float = 0.0) -> None:
+        if rate <= 0 or not math.isfinite(rate):
+            raise ValueError(f"replay rate must be > 0, got {rate!r}")
+        self.data, self.rate, self.loop = data, float(rate), bool(loop)
+        self.start_host_s = float(start_host_s)
+        a = data.arrays
+        self._rel = a.t_s - a.t_s[0]  # (N,) seconds into the data
+        self._seek = float(seek_s) % data.period_s if loop else float(seek_s)
+        self._lap = 0  # completed loops
+        self._i = int(np.searchsorted(self._rel, self._seek, side="left"))
+        self._roles = [Role(r) for r in a.role.tolist()]
+        self.emitted = 0
+
+    @property
+    def finished(self) -> bool:
+        return not self.loop and self._i >= len(self._rel)
+
+    def _host_time(self, lap: int, i: int) -> float:
+        p = lap * self.data.period_s + self._rel[i] - self._seek
+        return self.start_host_s + p / self.rate
+
+    def next_due_s(self) -> float | None:
+        """Host time of the next sample, or None when a non-looping replay has ended."""
+        if self._i >= len(self._rel):
+            if not self.loop:
+                return None
+            self._lap += 1
+            self._i = 0
+        return self._host_time(self._lap, self._i)
+
+    def take_due(self, host_s: float, max_samples: int = 10_000) -> tuple[list[SensorSample], list[bytes | None]]:
+        """Every sample due at or before host_s (at most max_samples), stamped with its due time."""
+        a, raw = self.data.arrays, self.data.raw
+        out: list[SensorSample] = []
+        raws: list[bytes | None] = []
+        while len(out) < max_samples:
+            due = self.next_due_s()
+            if due is None or due > host_s:
+                break
+            i = self._i
+            g = a.grip[i]
+            out.append(SensorSample(self._roles[i], a.position_m[i].copy(), a.orientation_wxyz[i].copy(), due,
+                                    bool(a.valid[i]), None if g != g else float(g), int(a.sensor_id[i])))
+            raws.append(raw[i])
+            self._i += 1
+        self.emitted += len(out)
+        return out, raws
