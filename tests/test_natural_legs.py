@@ -69,8 +69,10 @@ def _walk(geom, n=360, speed=1.2):
     ramp = np.clip(t / 0.5, 0, 1)
     dist = np.cumsum(speed * ramp) * DT
     pos[:, 2] += dist
-    pos[:, 1] += 0.01 * np.cos(4 * np.pi * t)  # vertical bob
-    pos[:, 0] += 0.02 * np.sin(2 * np.pi * t)  # sideways sway
+    # as people walk: the hips a little below their straight-leg height, bobbing twice per
+    # stride with the lowest point at double support, where the sideways sway is fastest
+    pos[:, 1] += 0.01 * np.cos(4 * np.pi * t) - 0.04 * geom.standing_hip_height
+    pos[:, 0] += 0.02 * np.cos(2 * np.pi * t)
     return pos
 
 
@@ -86,7 +88,8 @@ def test_walking_forward_alternates_steps_planted_feet_fixed_and_keep_up(geom):
     order = sorted([(s, k) for k in range(2) for s in starts[k]])
     alternations = sum(a[1] != b[1] for a, b in zip(order, order[1:], strict=False))
     assert alternations >= len(order) - 2
-    assert np.mean(moving[:, 0] & moving[:, 1]) < 0.05
+    # (after the first second, while the gait phase locks on to the pelvis's bob)
+    assert np.mean(moving[60:, 0] & moving[60:, 1]) < 0.05
     # a planted foot: its ball lies on the floor, and the foot only rolls about it (toe-off)
     assert np.mean(planted) > 0.4
     assert np.abs(sol.ball[1:][planted][:, 1] - FLOOR).max() < 1e-3

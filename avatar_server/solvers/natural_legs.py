@@ -25,6 +25,21 @@ The rules (parameters: :class:`NaturalLegParams`; what each bought: docs/solvers
   ``swing_s`` minus ``swing_s_per_m_s`` per m/s of pelvis speed (at least
   ``swing_min_s``), follows a smooth arc ``lift_m`` + ``lift_per_m_s`` x speed high, and
   lands on the neutral place predicted for the landing time (re-predicted every tick).
+- **Gait phase** (above ``gait_speed_m_s``): the hips' vertical bob is tracked; a minimum
+  counts once the hips rise ``bob_hyst_m`` above it after a descent from a maximum. The
+  step period is a running estimate (gain ``period_gain``, start ``period_s``) of the
+  intervals between minima within [``period_min_s``, ``period_max_s``]. At a minimum the
+  foot the pelvis sways towards (sway beyond ``gait_sway_m_s``, else the feet alternate)
+  is the landing foot (walking) or the stance foot (running, above ``run_speed_m_s``).
+  Walking: the landing foot, if still swinging, lands within ``swing_catch_s``; the
+  other swings to land at the next predicted minimum, ``gait_land_frac`` periods of
+  velocity ahead of neutral. Running: the stance foot lifts to land ``run_land_early_s``
+  before the minimum after next, the other lands that long before the next one, both
+  ``run_land_frac`` periods ahead. The steps of the next predicted minimum are taken
+  ``beat_lead_s`` after it (the detection comes later; a detection that agrees changes
+  nothing, one that disagrees re-times the swings from where the feet are). In gait only
+  these steps and an overstretched leg (``gait_overstretch``) step; without a minimum for
+  ``gait_hold_periods`` periods the trigger rules above take over again.
 - **Crouch**: the feet stay planted and the knees bend by IK towards the feet's
   direction (``knee_out_deg`` outwards); the feet stay flat until the ankle's
   dorsiflexion reaches ``dorsi_max_deg``, then the heel rises about the ball (also when
@@ -79,7 +94,7 @@ class NaturalLegParams:
     land_lookahead_s: float = 0.15  # a step lands where the pelvis velocity carries neutral this long ahead (s)
     land_ahead_max_m: float = 0.35  # at most this far ahead (m)
     # gait phase from the pelvis's sideways sway
-    gait_speed_m_s: float = 0.4  # above this pelvis speed a foot lifts only as the sway moves away from it
+    gait_speed_m_s: float = 0.6  # above this pelvis speed the feet step with the gait (bob and sway)
     sway_fast_tau_s: float = 0.05  # time constant of the fast pelvis velocity (s)
     sway_slow_tau_s: float = 0.50  # ... and of the slow one; sway velocity = fast - slow
     # stepping
@@ -93,6 +108,21 @@ class NaturalLegParams:
     swing_min_s: float = 0.20  # shortest swing (s)
     lift_m: float = 0.04  # swing arc height when slow (m)
     lift_per_m_s: float = 0.03  # extra arc height per m/s (m per m/s)
+    # gait phase from the pelvis's vertical bob
+    bob_hyst_m: float = 0.003  # a bob minimum is taken once the hips rise this much above their low (m)
+    period_s: float = 0.55  # step period (one foot's landing to the other's) before any is measured (s)
+    period_min_s: float = 0.25  # measured step periods outside these bounds are ignored (s)
+    period_max_s: float = 1.0
+    period_gain: float = 0.5  # weight of a newly measured period in the running estimate
+    gait_sway_m_s: float = 0.03  # sideways sway at the bob minimum weaker than this: the feet just alternate (m/s)
+    gait_land_frac: float = 0.5  # a gait step lands this many step periods of velocity ahead of neutral
+    run_speed_m_s: float = 1.6  # above this speed the minimum is mid-stance (running): that foot lifts next
+    run_land_frac: float = 0.0  # running: the step lands this many periods of velocity ahead of neutral
+    run_land_early_s: float = 0.08  # running: the swinging foot lands this long before the next minimum (s)
+    gait_hold_periods: float = 1.5  # without a bob minimum for this many periods, stepping falls back to triggers
+    swing_catch_s: float = 0.08  # a gait foot still swinging when it should have landed lands within this (s)
+    beat_lead_s: float = 0.0  # the steps of a predicted minimum are taken this long after it (s)
+    gait_overstretch: float = 1.05  # while in gait, only a leg overstretched beyond this fraction steps off-beat
     # crouch
     crouch_height: float = 0.80  # hips below this fraction of standing height report KNEE_BENDING
     dorsi_max_deg: float = 25.0  # ankle dorsiflexion beyond rest before the heel rises (deg)
@@ -125,6 +155,8 @@ class _Foot:
     syaw: float = 0.0
     height: float = 0.0
     fixed: tuple[float, float, float] | None = None  # fixed swing target (x, z, yaw), else neutral
+    ahead: float = 0.0  # landing look-ahead (s of velocity) beyond the landing time
+    slift: float = 0.0  # lift at the swing's start (a re-timed swing)
     down: bool = False  # knee-down state
     w: float = 0.0  # kneel weight (linear ramp; smoothstep applied on output)
 
@@ -147,6 +179,17 @@ class _Avatar:
     style: int = int(KneelStyle.MEDICAL)
     low_h: float = 0.0
     lying: bool = False
+    # vertical bob tracker
+    bob_desc: bool = True
+    bob_low: float = 0.0
+    bob_t_low: float = 0.0
+    bob_sway_low: float = 0.0
+    bob_high: float = 0.0
+    last_min_t: float = -1e9
+    period: float = 0.0
+    last_stance: int = -1
+    beat_t: float = 0.0  # predicted time of the next bob minimum
+    beat_done: bool = True  # its steps were taken already
 
 
 def _wrap(a: float) -> float:
@@ -230,11 +273,46 @@ class _Rules:
         f.swing = False
         f.fixed = None
 
-    def _start_swing(self, f: _Foot, t: float, speed: float, fixed=None) -> None:
+    def _swing_pose(self, k: int, f: _Foot, st: _Avatar, t: float, hips, yaw: float):
+        """Where a swinging foot is at time t: (bx, bz, yaw, lift, progress)."""
+        s = (t - f.t0) / f.dur
+        if f.fixed is not None:
+            tx, tz, tyaw = f.fixed
+        else:
+            tx, tz, tyaw = self._neutral(k, hips[k], yaw, st.vx, st.vz, max(f.dur - (t - f.t0), 0.0) + f.ahead)
+        if s >= 1.0:
+            return tx, tz, tyaw, 0.0, s
+        e = _smooth(s)
+        lift = f.slift * (1.0 - e) + f.height * math.sin(math.pi * max(s, 0.0))
+        return f.sx + (tx - f.sx) * e, f.sz + (tz - f.sz) * e, f.syaw + _wrap(tyaw - f.syaw) * e, lift, s
+
+    def _gait_swing(self, k: int, f: _Foot, st: _Avatar, t: float, hips, yaw: float, speed: float,
+                    land: float) -> None:
+        """Swing (or re-time a swinging) foot to land at time ``land`` on the gait's landing place."""
+        p = self.p
+        if f.swing:
+            bx, bz, fy, lift, s = self._swing_pose(k, f, st, t, hips, yaw)
+            if s >= 1.0:
+                return
+            f.x, f.z, f.yaw = bx, bz, fy
+            slift = lift
+        else:
+            slift = 0.0
+        frac = p.run_land_frac if speed > p.run_speed_m_s else p.gait_land_frac
+        self._start_swing(f, t, speed, dur=max(land - t, p.swing_catch_s),
+                          ahead=max(frac * st.period - (t - st.last_min_t), 0.0) if land <= t else frac * st.period)
+        f.slift = slift
+        if slift > 0.0:
+            f.height = 0.0 if land - t < 0.5 * p.swing_min_s else f.height
+
+    def _start_swing(self, f: _Foot, t: float, speed: float, fixed=None, dur: float | None = None,
+                     ahead: float | None = None) -> None:
         p = self.p
         f.swing = True
         f.t0 = t
-        f.dur = max(p.swing_min_s, p.swing_s - p.swing_s_per_m_s * speed)
+        f.dur = max(p.swing_min_s, p.swing_s - p.swing_s_per_m_s * speed) if dur is None else dur
+        f.ahead = p.land_lookahead_s if ahead is None else ahead
+        f.slift = 0.0
         f.sx, f.sz, f.syaw = f.x, f.z, f.yaw
         f.height = p.lift_m + p.lift_per_m_s * speed
         f.fixed = fixed
@@ -250,6 +328,10 @@ class _Rules:
             st.started = True
             st.t, st.px, st.pz, st.vx, st.vz = t, root_x, root_z, 0.0, 0.0
             st.low_h = st.hy = hip_h
+            st.bob_low = st.bob_high = hip_h  # a minimum counts only after a descent from a maximum
+            st.bob_desc = False
+            st.bob_t_low = t
+            st.period = p.period_s
             for k, f in enumerate(st.feet):
                 self._plant_neutral(k, f, hips[k], yaw)
             dt = 0.0
@@ -275,6 +357,7 @@ class _Rules:
                 st.t, st.px, st.pz = t, root_x, root_z
         speed = math.hypot(st.vx, st.vz)
         feet = st.feet
+        event = None if first or dt <= 0.0 else self._bob(st, t, hip_h, yaw)
 
         # --- kneeling: enter / leave
         can_kneel = hip_h < self.kneel_h
@@ -322,7 +405,7 @@ class _Rules:
         any_down = feet[0].down or feet[1].down
 
         # --- stepping
-        self._step(st, t, hips, yaw, hip_h, speed, floor_y, any_down)
+        self._step(st, t, hips, yaw, hip_h, speed, floor_y, any_down, event)
 
         # --- outputs
         out: list[float] = []
@@ -334,21 +417,9 @@ class _Rules:
                 rate = dt / max(p.blend_s, 1e-6)
                 f.w = min(f.w + rate, target) if target > f.w else max(f.w - rate, target)
             if f.swing:
-                s = (t - f.t0) / f.dur
-                if f.fixed is not None:
-                    tx, tz, tyaw = f.fixed
-                else:
-                    tx, tz, tyaw = self._neutral(k, hips[k], yaw, st.vx, st.vz,
-                                                 max(f.dur - (t - f.t0), 0.0) + p.land_lookahead_s)
+                bx, bz, fy, lift, s = self._swing_pose(k, f, st, t, hips, yaw)
                 if s >= 1.0:
-                    f.x, f.z, f.yaw, f.swing, f.fixed = tx, tz, tyaw, False, None
-                    bx, bz, fy, lift = tx, tz, tyaw, 0.0
-                else:
-                    e = _smooth(s)
-                    bx = f.sx + (tx - f.sx) * e
-                    bz = f.sz + (tz - f.sz) * e
-                    fy = f.syaw + _wrap(tyaw - f.syaw) * e
-                    lift = f.height * math.sin(math.pi * max(s, 0.0))
+                    f.x, f.z, f.yaw, f.swing, f.fixed = bx, bz, fy, False, None
             else:
                 bx, bz, fy, lift = f.x, f.z, f.yaw, 0.0
             out += [bx, bz, lift, fy, fy + self.kout[k], _smooth(f.w)]
@@ -384,31 +455,93 @@ class _Rules:
             nx, nz, nyaw = self._neutral(front, hips[front], yaw, 0.0, 0.0, 0.0)
             self._start_swing(ff, t, 0.0, (nx + fx * want, nz + fz * want, nyaw))
 
+    def _sway(self, st: _Avatar, yaw: float) -> float:
+        """Sideways sway velocity of the pelvis (left of the heading > 0), fast minus slow."""
+        return (st.fx - st.sx) * math.cos(yaw) - (st.fz - st.sz) * math.sin(yaw)
+
+    def _bob(self, st: _Avatar, t: float, hip_h: float, yaw: float) -> tuple[float, float] | None:
+        """Track the hips' vertical bob; returns (time, sideways sway) of a minimum once the
+        hips have risen ``bob_hyst_m`` above it, else None. Updates the step period."""
+        p = self.p
+        if st.bob_desc:
+            if hip_h < st.bob_low:
+                st.bob_low, st.bob_t_low, st.bob_sway_low = hip_h, t, self._sway(st, yaw)
+            elif hip_h > st.bob_low + p.bob_hyst_m:
+                st.bob_desc, st.bob_high = False, hip_h
+                interval = st.bob_t_low - st.last_min_t
+                if p.period_min_s <= interval <= p.period_max_s:
+                    st.period += p.period_gain * (interval - st.period)
+                st.last_min_t = st.bob_t_low
+                return st.bob_t_low, st.bob_sway_low
+        elif hip_h > st.bob_high:
+            st.bob_high = hip_h
+        elif hip_h < st.bob_high - p.bob_hyst_m:
+            st.bob_desc, st.bob_low, st.bob_t_low, st.bob_sway_low = True, hip_h, t, self._sway(st, yaw)
+        return None
+
     def _step(self, st: _Avatar, t: float, hips, yaw: float, hip_h: float, speed: float, floor_y: float,
-              any_down: bool) -> None:
+              any_down: bool, event: tuple[float, float] | None) -> None:
         p = self.p
         feet = st.feet
-        if any_down or feet[0].swing or feet[1].swing:
+        if any_down:
             return
         standing = hip_h >= p.step_min_height * self.stand_h and st.vy > -p.step_max_drop_m_s
+        gait = speed > p.gait_speed_m_s
+        if event is not None and standing and gait:
+            # a bob minimum: walking, the foot the pelvis sways towards has landed and the other
+            # lifts, landing at the next minimum; running, that foot is mid-stance and lifts next
+            t_low, sway_low = event
+            predicted = st.beat_done and abs(t_low - st.beat_t) < 0.5 * st.period  # acted on already
+            if abs(sway_low) >= p.gait_sway_m_s or st.last_stance < 0:
+                x = 0 if sway_low > 0.0 else 1
+            else:
+                x = st.last_stance if predicted else 1 - st.last_stance
+            same = predicted and x == st.last_stance
+            st.last_stance = x
+            st.beat_t, st.beat_done = t_low + st.period, False
+            if not same:
+                self._gait_beat(st, t, hips, yaw, speed, x, t_low)
+            return
+        in_gait = gait and t - st.last_min_t < p.gait_hold_periods * st.period
+        if in_gait and standing and not st.beat_done and st.last_stance >= 0 and t >= st.beat_t + p.beat_lead_s:
+            # the predicted next minimum: act on it now, the detection comes a little later
+            st.beat_done = True
+            st.last_stance = 1 - st.last_stance
+            self._gait_beat(st, t, hips, yaw, speed, st.last_stance, st.beat_t)
+            return
+        if feet[0].swing or feet[1].swing:
+            return
         best, best_score = -1, 1.0
         # sideways sway of the pelvis (left of the heading > 0): the weight moves towards that side
-        sway = (st.fx - st.sx) * math.cos(yaw) - (st.fz - st.sz) * math.sin(yaw)
-        gait = speed > p.gait_speed_m_s
+        sway = self._sway(st, yaw)
         for k, f in enumerate(feet):
             nx, nz, nyaw = self._neutral(k, hips[k], yaw, st.vx, st.vz, 0.0)
             score = 0.0
-            if standing and not (gait and sway * (1.0 if k == 0 else -1.0) > 0.0):
+            if standing and not in_gait and not (gait and sway * (1.0 if k == 0 else -1.0) > 0.0):
                 score = max(math.hypot(f.x - nx, f.z - nz) / p.step_trigger_m,
                             abs(_wrap(f.yaw - nyaw)) / max(self.turn, 1e-6))
             ax, ay, az = self._ankle(k, f, floor_y)
-            reach = math.dist((ax, ay, az), hips[k]) / (p.overstretch * self.leg_len[k])
+            reach = math.dist((ax, ay, az), hips[k]) / ((p.gait_overstretch if in_gait else p.overstretch)
+                                                        * self.leg_len[k])
             if reach > 1.0:
                 score = max(score, 1.0 + reach)
             if score > best_score:
                 best, best_score = k, score
         if best >= 0:
             self._start_swing(feet[best], t, speed)
+
+    def _gait_beat(self, st: _Avatar, t: float, hips, yaw: float, speed: float, x: int, t_low: float) -> None:
+        """The steps of a bob minimum at t_low with foot x the landing (walking) or stance (running) one."""
+        p = self.p
+        feet = st.feet
+        y = 1 - x
+        if speed > p.run_speed_m_s:
+            self._gait_swing(x, feet[x], st, t, hips, yaw, speed, t_low + 2.0 * st.period - p.run_land_early_s)
+            self._gait_swing(y, feet[y], st, t, hips, yaw, speed, t_low + st.period - p.run_land_early_s)
+        else:
+            if feet[x].swing:
+                self._gait_swing(x, feet[x], st, t, hips, yaw, speed, t)
+            self._gait_swing(y, feet[y], st, t, hips, yaw, speed, t_low + st.period)
 
 
 @dataclass
