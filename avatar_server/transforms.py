@@ -218,17 +218,18 @@ def rotvec_from_quat(q: np.ndarray) -> np.ndarray:
 def axis_rotation(axis: str, angle: np.ndarray) -> np.ndarray:
     """Matrices (..., 3, 3) of a rotation by ``angle`` (rad) about the x, y or z axis."""
     angle = np.asarray(angle, dtype=float)
-    c, s = np.cos(angle), np.sin(angle)
-    one, zero = np.ones_like(c), np.zeros_like(c)
-    if axis == "x":
-        rows = [[one, zero, zero], [zero, c, -s], [zero, s, c]]
-    elif axis == "y":
-        rows = [[c, zero, s], [zero, one, zero], [-s, zero, c]]
-    elif axis == "z":
-        rows = [[c, -s, zero], [s, c, zero], [zero, zero, one]]
-    else:
+    if axis not in ("x", "y", "z"):
         raise ValueError(f"axis must be 'x', 'y' or 'z', not {axis!r}")
-    return np.stack([np.stack(r, -1) for r in rows], -2)
+    c, s = np.cos(angle), np.sin(angle)
+    i = "xyz".index(axis)
+    j, k = (i + 1) % 3, (i + 2) % 3
+    m = np.zeros(angle.shape + (3, 3))
+    m[..., i, i] = 1.0
+    m[..., j, j] = c
+    m[..., k, k] = c
+    m[..., j, k] = -s
+    m[..., k, j] = s
+    return m
 
 
 def matrix_from_euler(angles: np.ndarray, order: str) -> np.ndarray:
@@ -283,14 +284,14 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     a = normalize(a)
     b = normalize(b)
-    v = np.cross(a, b)
+    v = cross(a, b)
     c = np.sum(a * b, axis=-1)
-    s = np.linalg.norm(v, axis=-1)
+    s = norm(v)
     angle = np.arctan2(s, c)
     # axis for (anti)parallel inputs: any perpendicular of a
-    alt = np.cross(a, np.array([1.0, 0.0, 0.0]))
-    alt2 = np.cross(a, np.array([0.0, 1.0, 0.0]))
-    alt = np.where(np.linalg.norm(alt, axis=-1, keepdims=True) < 1e-6, alt2, alt)
+    alt = cross(a, np.array([1.0, 0.0, 0.0]))
+    alt2 = cross(a, np.array([0.0, 1.0, 0.0]))
+    alt = np.where(norm(alt, keepdims=True) < 1e-6, alt2, alt)
     axis = np.where((s < 1e-9)[..., None], alt, v)
     return matrix_from_rotvec(normalize(axis) * angle[..., None])
 
@@ -313,8 +314,10 @@ def frame_from_axes(x_hint: np.ndarray, y: np.ndarray) -> np.ndarray:
     y = normalize(y)
     x = x_hint - np.sum(x_hint * y, axis=-1, keepdims=True) * y
     x = normalize(x)
-    z = np.cross(x, y)
-    return np.stack([x, y, z], axis=-1)
+    z = cross(x, y)
+    out = np.empty(z.shape + (3,))
+    out[..., 0], out[..., 1], out[..., 2] = x, y, z
+    return out
 
 
 def yaw_of(r: np.ndarray) -> np.ndarray:
