@@ -20,6 +20,7 @@ from . import __version__
 from .daemon.cli import add_daemon_commands
 from .errors import AvatarError, UsageError
 from .solvers import DEFAULT_SOLVER, SOLVERS
+from .watch import add_watch_arguments, run_watch
 
 EXIT_USAGE = 2
 EXIT_INPUT = 1
@@ -165,6 +166,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_evaluate)
 
     add_daemon_commands(sub)  # serve, record
+
+    w = sub.add_parser("watch", help="connect to a running daemon and show its avatars live (docs/watch.md)")
+    add_watch_arguments(w)
+    w.set_defaults(func=run_watch)
     return p
 
 
