@@ -18,6 +18,7 @@ import numpy as np
 
 from . import __version__
 from .daemon.cli import add_daemon_commands
+from .devices.cli import add_device_commands
 from .errors import AvatarError, UsageError
 from .solvers import DEFAULT_SOLVER, SOLVERS
 from .watch import add_watch_arguments, run_watch
@@ -166,6 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_evaluate)
 
     add_daemon_commands(sub)  # serve, record
+    add_device_commands(sub)  # devices, emulate
 
     w = sub.add_parser("watch", help="connect to a running daemon and show its avatars live (docs/watch.md)")
     add_watch_arguments(w)

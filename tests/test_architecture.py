@@ -76,7 +76,9 @@ PURE_PATTERNS = [
     "transforms", "skeleton", "joints", "calibration", "sensors", "solvers.*", "recording.*",
     "mocap.*", "evaluation.metrics", "evaluate", "bvh_writer", "wire.*", "devices.*",
 ]
-PURE_MODULES = [m for pat in PURE_PATTERNS for m in _discover(pat)]
+IMPURE = {"avatar_server.devices.transport", "avatar_server.devices.hid_transport", "avatar_server.devices.cli"}
+"""The thin I/O layers that live beside the pure device parsers (threads, ports, a clock)."""
+PURE_MODULES = [m for pat in PURE_PATTERNS for m in _discover(pat) if m not in IMPURE]
 
 
 def imports_of(source: str, module: str, is_package: bool) -> list[tuple[str, str, int]]:

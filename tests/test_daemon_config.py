@@ -120,10 +120,10 @@ def test_a_wrong_key_names_the_file_the_key_and_what_was_expected(tmp_path, text
      "unknown body dimension"),
     ('name = ""\n[avatar.source]\nrecording = "%s"', "avatar[0].name", "a non-empty string"),
     ('name = "x"', "avatar[0].source", "a [avatar.source] table"),
-    ('name = "x"\n[avatar.source]\ndevices = "vive"\n[avatar.source.stations]\n1 = "head"',
-     "avatar[0].source.devices", "not supported by this build"),
-    ('name = "x"\n[avatar.source]\ndevices = "vive"\n[avatar.source.stations]\n1 = "tail"',
-     "avatar[0].source.stations.1", "unknown sensor role"),
+    ('name = "x"\n[avatar.source]\ndevices = "vive"', "avatar[0].source.devices", "an array of tables"),
+    ('name = "x"\n[[avatar.source.devices]]\nkind = "fastrak"\nport = "/dev/x"\n'
+     '[avatar.source.devices.stations]\n1 = "tail"',
+     "avatar[0].source.devices[0].stations.1", "unknown sensor role"),
 ])
 def test_avatar_mistakes_are_named_precisely(tmp_path, avatar, key, expected):
     p = write(tmp_path, "[[avatar]]\n" + avatar.replace("%s", str(WALK)) + "\n")

@@ -36,15 +36,59 @@ class ConfigError(InputError):
     """A config file is unreadable or has a wrong key or value; the message names both."""
 
 
+DEVICE_KINDS = ("fastrak", "flock", "liberty", "hydra")
+HEMISPHERE_NAMES = ("forward", "aft", "right", "left", "lower", "upper")
+
+
+@dataclass(frozen=True)
+class DeviceConfig:
+    """One tracker device of an avatar (docs/config.md, ``[[avatar.source.devices]]``).
+
+    kind: one of :data:`DEVICE_KINDS`. port: serial device path or pyserial URL (hydra: the
+    HID path, None = the first Hydra found). stations: (station, role) pairs: FASTRAK and
+    LIBERTY station numbers, Flock FBB addresses, Hydra 1 = left controller, 2 = right.
+    hemisphere: a name of :data:`HEMISPHERE_NAMES` or an (x, y, z) vector in the
+    transmitter's axes (FASTRAK, LIBERTY). origin_m / turned_deg: where the transmitter
+    (Hydra: the base) is in our world and its heading. unit: "in" or "cm" on the wire
+    (FASTRAK, LIBERTY). binary: FASTRAK binary output. model: LIBERTY "liberty", "patriot"
+    or "latus". range_in: Flock position full scale. filter: run the hemisphere-flip and
+    jump filter (docs/devices.md 1.2) with max_speed_m_s. watchdog_s: silence that marks
+    the device lost. reconnect_s: (first, max) backoff. startup_time_scale: multiplies the
+    startup waits (1 for hardware; emulators answer at once).
+    """
+
+    kind: str
+    port: str | None
+    stations: tuple[tuple[int, Role], ...]
+    baud: int = 115200
+    hemisphere: str | tuple[float, float, float] = "lower"
+    origin_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    turned_deg: float = 0.0
+    unit: str = "in"
+    binary: bool = True
+    model: str = "liberty"
+    range_in: float = 36.0
+    filter: bool = True
+    max_speed_m_s: float = 15.0
+    watchdog_s: float = 2.0
+    reconnect_s: tuple[float, float] = (0.5, 10.0)
+    startup_time_scale: float = 1.0
+
+    @property
+    def label(self) -> str:
+        return f"{self.kind} {self.port or 'auto'}"
+
+
 @dataclass(frozen=True)
 class SourceConfig:
     """Where an avatar's four sensor streams come from.
 
     kind: "recording" (an .avrec file), "bvh" (a virtual actor synthesized from a clip)
-    or "devices" (tracker hardware; reserved, not in this build).
+    or "devices" (tracker hardware: ``devices``, one :class:`DeviceConfig` each).
     rate: playback speed (1 = real time). loop: start over at the end. seek_s: start
     this many seconds into the data. bvh_scale: metres per BVH unit (None: detected).
-    stations: for devices, station id -> role.
+    For devices, path is the optional calibration recording whose body, mounts and
+    floor the avatar uses (else the config's body and typical mounts).
     """
 
     kind: str
@@ -53,7 +97,7 @@ class SourceConfig:
     loop: bool = True
     seek_s: float = 0.0
     bvh_scale: float | None = None
-    stations: tuple[tuple[str, Role], ...] = ()
+    devices: tuple[DeviceConfig, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -199,6 +243,15 @@ def config_from_dict(data: Mapping[str, Any], path: Path | None = None) -> Confi
     auth = _auth(root.table("auth"))
     avatars = tuple(_avatar(t, base) for t in root.tables("avatar"))
     root.done()
+    ports: dict[str, str] = {}
+    for i, a in enumerate(avatars):
+        for d in a.source.devices:
+            if d.port is None or "://" in d.port:
+                continue
+            if d.port in ports:
+                raise ConfigError(f"{name}: avatar[{i}].source.devices: port {d.port} is also used by "
+                                  f"{ports[d.port]}; expected each port once (one device serves one avatar)")
+            ports[d.port] = f"avatar {a.name!r}"
     names = [a.name for a in avatars]
     for i, n in enumerate(names):
         if n in names[:i]:
@@ -279,7 +332,7 @@ class _Table:
         if isinstance(v, Mapping):
             v = [v]
         if not isinstance(v, list):
-            raise self.error(k, "an array of tables ([[avatar]])", v)
+            raise self.error(k, f"an array of tables ([[{self.key(k)}]])", v)
         return [_Table(t, self.file, f"{self.key(k)}[{i}]") for i, t in enumerate(v)]
 
     def done(self) -> None:
@@ -386,27 +439,14 @@ def _source(t: _Table, base: Path) -> SourceConfig:
     kinds = [k for k in ("recording", "bvh", "devices") if k in t.data]
     if len(kinds) != 1:
         raise ConfigError(f"{t.file}: {t.where}: expected exactly one of recording = \"FILE.avrec\", "
-                          f"bvh = \"CLIP.bvh\" or devices = \"DRIVER\", got {kinds or 'none'}")
+                          f"bvh = \"CLIP.bvh\" or [[{t.key('devices')}]] tables, got {kinds or 'none'}")
     kind = kinds[0]
+    if kind == "devices":
+        return _devices_source(t, base)
     rate = t.number("rate", 1.0, low=0.0, high=100.0, low_open=True)
     loop = t.boolean("loop", True)
     seek = t.number("seek_s", 0.0, low=0.0)
     bvh_scale = t.number("bvh_scale", None, low=0.0, high=10.0, low_open=True)
-    stations_t = t.table("stations", optional=True)
-    if kind == "devices":
-        t.string("devices")
-        if stations_t is None:
-            raise t.error("stations", "a table of station id -> role (head, pelvis, left_hand, right_hand)",
-                          show=False)
-        for k, v in stations_t.data.items():
-            try:
-                Role.parse(v if isinstance(v, str) else repr(v))
-            except ValueError as e:
-                raise ConfigError(f"{t.file}: {stations_t.key(str(k))}: {e}") from None
-        raise ConfigError(f"{t.file}: {t.key('devices')}: tracker devices are not supported by this build yet; "
-                          "expected recording = ... or bvh = ...")
-    if stations_t is not None:
-        raise t.error("stations", "stations only with devices = ...", show=False)
     p = t.path(kind, base)
     if not p.is_file():
         raise t.error(kind, f"an existing {'.avrec' if kind == 'recording' else '.bvh'} file", str(p))
@@ -414,3 +454,101 @@ def _source(t: _Table, base: Path) -> SourceConfig:
         raise t.error("bvh_scale", "bvh_scale only with bvh = ...", show=False)
     t.done()
     return SourceConfig(kind, p, rate, loop, seek, bvh_scale)
+
+
+def _devices_source(t: _Table, base: Path) -> SourceConfig:
+    devs = t.tables("devices")
+    if not devs:
+        raise t.error("devices", "at least one [[...devices]] table (kind, port, stations)", show=False)
+    calib = t.path("calibration", base)
+    if calib is not None and not calib.is_file():
+        raise t.error("calibration", "an existing .avrec file (its body, mounts and floor are used)", str(calib))
+    devices = tuple(_device(d) for d in devs)
+    t.done()
+    seen: dict[Role, str] = {}
+    for d, dt in zip(devices, devs, strict=True):
+        for station, role in d.stations:
+            if role in seen:
+                raise ConfigError(f"{dt.file}: {dt.key('stations')}.{station}: the {role.label} sensor is already "
+                                  f"given by {seen[role]}; expected each role once per avatar")
+            seen[role] = f"{d.label} station {station}"
+    missing = [r.label for r in Role if r not in seen]
+    if missing:
+        raise ConfigError(f"{t.file}: {t.key('devices')}: no station is the {', '.join(missing)} sensor; "
+                          "expected the devices' stations to cover head, pelvis, left_hand and right_hand")
+    return SourceConfig("devices", calib, devices=devices)
+
+
+def _vector(t: _Table, k: str, default, expected: str):
+    v = t.get(k, (list,), expected, None)
+    if v is None:
+        return default
+    if len(v) != 3 or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v):
+        raise t.error(k, expected, v)
+    return tuple(float(x) for x in v)
+
+
+_MAX_STATION = {"fastrak": 4, "flock": 30, "liberty": 16, "hydra": 2}
+
+
+def _device(t: _Table) -> DeviceConfig:
+    kind = t.string("kind", None, DEVICE_KINDS)
+    if kind is None:
+        raise t.error("kind", f"one of {', '.join(DEVICE_KINDS)}", show=False)
+    port = t.string("port")
+    if kind != "hydra" and not port:
+        raise t.error("port", "the serial port, e.g. \"/dev/ttyUSB0\" (or a pyserial URL)", port)
+    st = t.table("stations", optional=True)
+    if st is None or not st.data:
+        raise t.error("stations", "a table of station -> role, e.g. { 1 = \"head\", 2 = \"pelvis\" }", show=False)
+    top = _MAX_STATION[kind]
+    stations = []
+    for k, v in st.data.items():
+        try:
+            n = int(k)
+        except ValueError:
+            n = -1
+        if not 1 <= n <= top:
+            raise ConfigError(f"{st.file}: {st.key(str(k))}: expected a {kind} station number from 1 to {top}")
+        try:
+            role = Role.parse(v if isinstance(v, str) else repr(v))
+        except ValueError as e:
+            raise ConfigError(f"{st.file}: {st.key(str(k))}: {e}") from None
+        stations.append((n, role))
+    hemi_expected = f"one of {', '.join(HEMISPHERE_NAMES)} or an [x, y, z] vector in the transmitter's axes"
+    hemi = t.get("hemisphere", (str, list), hemi_expected, "lower")
+    if isinstance(hemi, str):
+        if hemi not in HEMISPHERE_NAMES:
+            raise t.error("hemisphere", hemi_expected, hemi)
+    else:
+        if kind == "flock":
+            raise t.error("hemisphere", f"a Flock hemisphere name: one of {', '.join(HEMISPHERE_NAMES)}", hemi)
+        hemi = _vector(t, "hemisphere", None, hemi_expected)
+    origin = _vector(t, "origin_m", (0.0, 0.0, 0.0), "[x, y, z] in metres (the transmitter in our world)")
+    reconnect = t.get("reconnect_s", (list,), "[first, max] seconds, first > 0, max >= first", None)
+    if reconnect is not None:
+        ok = (len(reconnect) == 2 and all(isinstance(x, int | float) and not isinstance(x, bool) for x in reconnect)
+              and 0 < reconnect[0] <= reconnect[1] <= 3600)
+        if not ok:
+            raise t.error("reconnect_s", "[first, max] seconds, first > 0, max >= first", reconnect)
+        reconnect = (float(reconnect[0]), float(reconnect[1]))
+    range_in = t.number("range_in", 36.0, low=36.0, high=144.0)
+    if range_in not in (36.0, 72.0, 144.0):
+        raise t.error("range_in", "36, 72 or 144 (inches; 144 = extended range transmitter)", range_in)
+    out = DeviceConfig(
+        kind=kind, port=port, stations=tuple(sorted(stations)),
+        baud=t.integer("baud", 115200, low=1200, high=4_000_000),
+        hemisphere=hemi, origin_m=origin,
+        turned_deg=t.number("turned_deg", 0.0, low=-360.0, high=360.0),
+        unit=t.string("unit", "in", ("in", "cm")),
+        binary=t.boolean("binary", True),
+        model=t.string("model", "liberty", ("liberty", "patriot", "latus")),
+        range_in=range_in,
+        filter=t.boolean("filter", True),
+        max_speed_m_s=t.number("max_speed_m_s", 15.0, low=0.0, high=1000.0, low_open=True),
+        watchdog_s=t.number("watchdog_s", 2.0, low=0.05, high=60.0),
+        reconnect_s=reconnect or (0.5, 10.0),
+        startup_time_scale=t.number("startup_time_scale", 1.0, low=0.0, high=10.0, low_open=True),
+    )
+    t.done()
+    return out

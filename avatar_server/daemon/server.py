@@ -37,25 +37,28 @@ from ..wire import (
     Calibrate,
     Context,
     ErrorCode,
+    Event,
     EventKind,
     MsgType,
     SetRate,
     Subscribe,
     assemble_frame_message,
     encode_error,
+    encode_event,
     parse_client_message,
 )
 from ..wire.messages import FATAL_CODES, MAX_CLIENT_MESSAGE
 from . import codec
 from .broadcast import Broadcaster, Client
 from .config import AvatarConfig, Config, ConfigError, SourceConfig, load_config
+from .devices import DeviceSource
 from .http import make_process_request
 from .loop import SolveLoop
 from .metrics import Metrics
 from .recorder import SessionRecorder
 from .replay import ReplaySource
 from .scene import Avatar, Scene
-from .sources import SourceData, load_source
+from .sources import SourceData, load_live_source, load_source
 
 log = logging.getLogger("avatar_server.daemon")
 
@@ -81,6 +84,9 @@ class AvatarServer:
         self.recorder: SessionRecorder | None = None
         self.ws: Server | None = None
         self._sources: dict[int, asyncio.Task] = {}
+        self.device_sources: dict[int, DeviceSource] = {}
+        self.device_openers: dict = {}  # tests: hid_opener / serial_opener for the device links
+        self._event_tasks: set[asyncio.Task] = set()
         self._loop_task: asyncio.Task | None = None
         self._connections: dict[int, ServerConnection] = {}
         self._data_cache: dict[tuple, SourceData] = {}
@@ -195,7 +201,9 @@ class AvatarServer:
         return {"ok": not self._stopping and self._loop_task is not None and not self._loop_task.done(),
                 "version": __version__, "uptime_s": round(self.clock() - self.started_s, 3),
                 "clients": len(self.broadcaster.clients), "avatars": [a.name for a in self.scene.avatars.values()],
-                "ticks": self.metrics.ticks}
+                "ticks": self.metrics.ticks,
+                **({"devices": {self.scene.avatars[aid].name: src.states for aid, src in self.device_sources.items()
+                                if aid in self.scene.avatars}} if self.device_sources else {})}
 
     # --- avatars and sources --------------------------------------------------------------
 
@@ -203,6 +211,12 @@ class AvatarServer:
         """Load each avatar's source data (blocking file I/O and synthesis; run in a thread)."""
         out = {}
         for a in avatars:
+            if a.source.kind == "devices":
+                try:
+                    out[a.name] = load_live_source(a.name, a.source, a.body)
+                except (AvatarError, ValueError, OSError) as e:
+                    raise ConfigError(f"avatar {a.name!r}: cannot load its calibration {a.source.path}: {e}") from None
+                continue
             key = (a.source.kind, a.source.path, a.source.bvh_scale)
             if key not in self._data_cache:
                 try:
@@ -232,10 +246,25 @@ class AvatarServer:
                 self.metrics.samples_recorded += len(samples)
             self.loop.notify_input()
 
-        src = ReplaySource(a.name, a.data, a.cfg.source, sink, self.clock)
+        if a.cfg.source.kind == "devices":
+            src = DeviceSource(a.name, a.cfg.source, sink, lambda kind, role: self._source_event(aid, kind, role),
+                               keep_raw=self.recorder is not None, clock=self.clock, **self.device_openers)
+            self.device_sources[aid] = src
+        else:
+            src = ReplaySource(a.name, a.data, a.cfg.source, sink, self.clock)
         self._sources[aid] = asyncio.get_running_loop().create_task(src.run(), name=f"source-{a.name}")
 
+    def _source_event(self, aid: int, kind: EventKind, role) -> None:
+        """A device source lost or got back a sensor: tell every client (SPEC 7, source_lost / source_back)."""
+        if self._stopping or aid not in self.scene.avatars:
+            return
+        msg = encode_event(Event(kind, aid, float(self.clock()), sensor=int(role)))
+        task = asyncio.get_running_loop().create_task(self._tell_all(msg))
+        self._event_tasks.add(task)
+        task.add_done_callback(self._event_tasks.discard)
+
     async def _remove_avatar(self, aid: int) -> None:
+        self.device_sources.pop(aid, None)
         t = self._sources.pop(aid, None)
         if t is not None:
             t.cancel()

@@ -69,6 +69,37 @@ class SourceData:
         self.period_s = float(t[-1] - t[0]) + step
 
 
+@dataclass
+class LiveSourceData(SourceData):
+    """A live source (tracker devices): no samples, only what the avatar is built with
+    (body, mounts, floor) and its sensors. ``label`` is unique per avatar, so two device
+    avatars never share a solve group: a group waits for all its members to be ready, and
+    one user's device that never connects must not hold the others back."""
+
+    def __post_init__(self) -> None:
+        self.period_s = 0.0
+
+
+def _empty_arrays() -> SampleArrays:
+    return SampleArrays(np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int8), np.zeros((0, 3)),
+                        np.zeros((0, 4)), np.zeros(0, bool), np.zeros(0))
+
+
+def load_live_source(avatar: str, cfg: SourceConfig, body: BodyDimensions | None) -> LiveSourceData:
+    """What a devices source implies: the calibration recording's body, mounts and floor
+    (``cfg.path``), else ``body`` (or default proportions), typical mounts, floor at y = 0."""
+    sensors = tuple(SensorDesc(int(role), role, f"{d.label} station {st}")
+                    for d in cfg.devices for st, role in d.stations)
+    sensors = tuple(sorted(sensors, key=lambda s: s.id))
+    label = f"devices:{avatar}"
+    if cfg.path is not None:
+        from ..recording.format import read_recording
+
+        h = read_recording(cfg.path).header
+        return LiveSourceData(label, _empty_arrays(), [], sensors, h.body, h.mounts, h.calibration, h.floor_y_m)
+    return LiveSourceData(label, _empty_arrays(), [], sensors, body or BodyDimensions(), None, None, 0.0)
+
+
 def _sorted(arrays: SampleArrays, raw: list[bytes | None]) -> tuple[SampleArrays, list[bytes | None]]:
     order = np.argsort(arrays.t_s, kind="stable")
     if np.all(order == np.arange(len(order))):

@@ -378,15 +378,18 @@ class MagneticFilter:
     ``max_speed_m_s * dt + slack_m`` is flagged (``trusted`` False) and does not move the
     reference. ``reacquire`` consecutive flagged readings that agree with each other (each
     within the same bound of the previous one) are accepted as the sensor's new place.
+    ``min_dt_s`` floors dt (the sensor's record period): records that reach the host in one
+    burst carry the same arrival time, which would otherwise leave only ``slack_m``.
     """
 
     def __init__(self, center_m=(0.0, 0.0, 0.0), *, max_speed_m_s: float = 15.0, slack_m: float = 0.05,
-                 side=None, reacquire: int = 3) -> None:
+                 side=None, reacquire: int = 3, min_dt_s: float = 0.0) -> None:
         self.center = np.asarray(center_m, dtype=float).reshape(3)
         self.max_speed_m_s = float(max_speed_m_s)
         self.slack_m = float(slack_m)
         self.side = None if side is None else np.asarray(side, dtype=float).reshape(3)
         self.reacquire = int(reacquire)
+        self.min_dt_s = float(min_dt_s)
         self.sign = 1.0
         self.counters = FilterCounters()
         self._last: np.ndarray | None = None  # last trusted position relative to the center
@@ -394,7 +397,7 @@ class MagneticFilter:
         self._pending: list[tuple[float, np.ndarray]] = []
 
     def _bound(self, dt: float) -> float:
-        return self.max_speed_m_s * max(dt, 0.0) + self.slack_m
+        return self.max_speed_m_s * max(dt, self.min_dt_s) + self.slack_m
 
     def apply(self, t_s: float, position_m) -> tuple[np.ndarray, bool]:
         """(corrected position (3,) m, trusted) for one reading at time t_s."""
