@@ -16,6 +16,10 @@ import numpy as np
 
 EPS = 1e-12
 _EYE3 = np.eye(3)
+# matrix_from_rotvec: products t k_i k_j (i < j), the s k entries beside them, and where
+# each of [diagonal (3), product + s k (3), product - s k (3)] goes in the row-major matrix
+_ROT_I, _ROT_J, _ROT_S = np.array([0, 0, 1]), np.array([1, 2, 2]), np.array([2, 1, 0])
+_ROT_PERM = np.array([0, 6, 4, 3, 1, 8, 7, 5, 2])
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -126,14 +130,13 @@ def quat_from_matrix(m: np.ndarray) -> np.ndarray:
     m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
     m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
     m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    # 4 * q_i * q_j for each candidate row (largest of w, x, y, z)
-    cand = np.empty(m.shape[:-2] + (4, 4))
-    cand[..., 0, :] = np.stack([1 + m00 + m11 + m22, m21 - m12, m02 - m20, m10 - m01], -1)
-    cand[..., 1, :] = np.stack([m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20], -1)
-    cand[..., 2, :] = np.stack([m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21], -1)
-    cand[..., 3, :] = np.stack([m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22], -1)
-    diag = np.einsum("...ii->...i", cand)
-    k = np.argmax(diag, axis=-1)
+    # 4 * q_i * q_j for each candidate row (largest of w, x, y, z): the 10 distinct values
+    # in one stack (the same arithmetic as four rows, bit for bit)
+    d0, d1, d2, d3 = 1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22
+    a, b, c = m21 - m12, m02 - m20, m10 - m01
+    e, f, g = m01 + m10, m02 + m20, m12 + m21
+    cand = np.stack([d0, a, b, c, a, d1, e, f, b, e, d2, g, c, f, g, d3], -1).reshape(m.shape[:-2] + (4, 4))
+    k = np.argmax(np.stack([d0, d1, d2, d3], -1), axis=-1)
     q = np.take_along_axis(cand, k[..., None, None], axis=-2)[..., 0, :]
     q = q / np.maximum(norm(q, keepdims=True), EPS)
     return np.where(q[..., :1] < 0, -q, q)
@@ -177,25 +180,23 @@ def quat_slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def matrix_from_rotvec(r: np.ndarray) -> np.ndarray:
-    """Rotation matrices from rotation vectors (axis * angle in rad), shape (..., 3)."""
+    """Rotation matrices from rotation vectors (axis * angle in rad), shape (..., 3).
+
+    Rodrigues' formula, entry by entry as R = c I + t k k^T + s [k]x (t = 1 - c), in a
+    few whole-array operations (the hot path calls this on small batches, where each
+    numpy call costs more than its arithmetic); the same arithmetic as nine separate
+    entries, bit for bit."""
     r = np.asarray(r, dtype=float)
     theta = norm(r)
     k = r / np.maximum(theta, EPS)[..., None]
-    s = np.sin(theta)
-    c = np.cos(theta)
-    t = 1.0 - c
-    kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
-    m = np.empty(r.shape[:-1] + (3, 3))
-    m[..., 0, 0] = c + t * kx * kx
-    m[..., 0, 1] = t * kx * ky - s * kz
-    m[..., 0, 2] = t * kx * kz + s * ky
-    m[..., 1, 0] = t * kx * ky + s * kz
-    m[..., 1, 1] = c + t * ky * ky
-    m[..., 1, 2] = t * ky * kz - s * kx
-    m[..., 2, 0] = t * kx * kz - s * ky
-    m[..., 2, 1] = t * ky * kz + s * kx
-    m[..., 2, 2] = c + t * kz * kz
-    return m
+    s = np.sin(theta)[..., None]
+    c = np.cos(theta)[..., None]
+    tk = (1.0 - c) * k
+    sk = s * k
+    prod = tk[..., _ROT_I] * k[..., _ROT_J]  # t kx ky, t kx kz, t ky kz
+    skew = sk[..., _ROT_S]  # s kz, s ky, s kx
+    flat = np.concatenate([c + tk * k, prod + skew, prod - skew], axis=-1)
+    return flat[..., _ROT_PERM].reshape(r.shape[:-1] + (3, 3))
 
 
 def rotvec_from_matrix(m: np.ndarray) -> np.ndarray:

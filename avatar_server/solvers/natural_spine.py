@@ -21,7 +21,7 @@ from functools import cached_property
 import numpy as np
 
 from ..skeleton import Skeleton
-from ..transforms import matrix_from_rotvec, rotation_between, rotvec_from_matrix, swing_twist
+from ..transforms import matrix_from_rotvec, norm, rotation_between, rotvec_from_matrix, swing_twist
 from .spine import CERVICAL, LUMBAR_THORACIC
 
 N_LUMBAR = 5
@@ -69,24 +69,28 @@ class SpineModel:
         """(24, 3): offsets of vl4..vt1, vc7..vc1, skullbase (each carried by the joint before it)."""
         off = self.skeleton.offsets_m
         idx = list(self.lt_index[1:]) + list(self.cervical_index) + [self.skullbase]
-        return off[idx]
+        return off[..., idx, :]
 
     @cached_property
     def vl5_offset(self) -> np.ndarray:
-        return self.skeleton.offsets_m[self.lt_index[0]]
+        return self.skeleton.offsets_m[..., self.lt_index[0], :]
 
     @cached_property
     def bend_gain(self) -> float:
         """How far the vl5->skull-base chord turns per radian of per-segment lumbar bend
-        (thoracic at ``thoracic_bend_ratio`` of it), at rest."""
+        (thoracic at ``thoracic_bend_ratio`` of it), at rest. A float; (B,) for a
+        :class:`~avatar_server.solvers.batch.SkeletonBatch`."""
         beta = 1e-3
         ratio = self.params.thoracic_bend_ratio
         eye = np.eye(3)[None]
         c0, _ = _skull_base(self, _chain_rotations(self, np.zeros((1, 3)), np.zeros((1, 3))), eye)
         c1, _ = _skull_base(self, _chain_rotations(self, np.array([[beta, 0, 0]]), np.array([[ratio * beta, 0, 0]])),
                             eye)
-        cos = np.dot(c0[0], c1[0]) / np.linalg.norm(c0[0]) / np.linalg.norm(c1[0])
-        return float(np.arccos(np.clip(cos, -1, 1)) / beta)
+        if self.offsets.ndim == 2:
+            cos = np.dot(c0[0], c1[0]) / np.linalg.norm(c0[0]) / np.linalg.norm(c1[0])
+            return float(np.arccos(np.clip(cos, -1, 1)) / beta)
+        cos = np.sum(c0 * c1, axis=-1) / norm(c0) / norm(c1)
+        return np.arccos(np.clip(cos, -1, 1)) / beta
 
     @cached_property
     def cervical_weights(self) -> np.ndarray:
@@ -96,27 +100,36 @@ class SpineModel:
         return w / w.sum() * self.params.neck_share
 
 
+_K_CHAIN = np.concatenate([np.arange(1, N_LUMBAR + 1), np.arange(1, N_THORACIC + 1)]).astype(float)[:, None]
+
+
 def _chain_rotations(model: SpineModel, lumbar: np.ndarray, thoracic: np.ndarray) -> np.ndarray:
-    """(B, 17, 3, 3) root-relative world rotations of vl5..vt1 for per-segment rotation
-    vectors lumbar (B, 3) and thoracic (B, 3)."""
-    k_l = np.arange(1, N_LUMBAR + 1, dtype=float)
-    k_t = np.arange(1, N_THORACIC + 1, dtype=float)
-    lum = matrix_from_rotvec(lumbar[:, None, :] * k_l[None, :, None])  # (B, 5, 3, 3)
-    tho = matrix_from_rotvec(thoracic[:, None, :] * k_t[None, :, None])  # (B, 12, 3, 3)
-    return np.concatenate([lum, lum[:, -1:] @ tho], axis=1)
+    """(..., 17, 3, 3) root-relative world rotations of vl5..vt1 for per-segment rotation
+    vectors lumbar (..., 3) and thoracic (..., 3)."""
+    rv = np.concatenate([lumbar[..., None, :], thoracic[..., None, :]], axis=-2)
+    rv = rv[..., [0] * N_LUMBAR + [1] * N_THORACIC, :] * _K_CHAIN
+    m = matrix_from_rotvec(rv)  # (..., 17, 3, 3): lumbar k * l, then thoracic k * t
+    m[..., N_LUMBAR:, :, :] = m[..., N_LUMBAR - 1:N_LUMBAR, :, :] @ m[..., N_LUMBAR:, :, :]
+    return m
 
 
 def _skull_base(model: SpineModel, chain: np.ndarray, head_rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Skull base position (B, 3) relative to vl5 in the root frame, and the neck rotation
-    vector (B, 3) in vt1's frame, for trunk rotations ``chain`` and the head's rotation
-    ``head_rel`` (B, 3, 3) relative to the root."""
-    vt1 = chain[:, -1]
-    neck_rv = rotvec_from_matrix(np.swapaxes(vt1, -1, -2) @ head_rel)  # (B, 3)
+    """Skull base position (..., 3) relative to vl5 in the root frame, and the neck rotation
+    vector (..., 3) in vt1's frame, for trunk rotations ``chain`` and the head's rotation
+    ``head_rel`` (..., 3, 3) relative to the root (leading axes broadcast)."""
+    vt1 = chain[..., -1, :, :]
+    neck_rv = rotvec_from_matrix(np.swapaxes(vt1, -1, -2) @ head_rel)  # (..., 3)
     cum = np.cumsum(model.cervical_weights)
-    neck = vt1[:, None] @ matrix_from_rotvec(neck_rv[:, None, :] * cum[None, :, None])  # (B, 7, 3, 3)
-    carriers = np.concatenate([chain, neck], axis=1)  # (B, 24, 3, 3): carry vl4..skullbase offsets
-    pos = np.einsum("bkij,kj->bi", carriers, model.offsets)
+    neck = vt1[..., None, :, :] @ matrix_from_rotvec(neck_rv[..., None, :] * cum[:, None])  # (..., 7, 3, 3)
+    carriers = np.concatenate([chain, neck], axis=-3)  # (..., 24, 3, 3): carry vl4..skullbase offsets
+    pos = np.einsum("...kij,...kj->...i", carriers, model.offsets)
     return pos, neck_rv
+
+
+_EPS = 1e-4
+_PROBES = np.concatenate([np.zeros((1, 4)), _EPS * np.eye(4)])
+_FRACS = np.array([1.0, 0.5, 0.25])
+_EYE4 = np.eye(4)
 
 
 def solve_spine_natural(
@@ -154,50 +167,58 @@ def solve_spine_natural(
     else:
         x = np.zeros((b, 4))
         rest_chord, _ = _skull_base(model, _chain_rotations(model, np.zeros((b, 3)), np.zeros((b, 3))), head_rel)
-        start = rotvec_from_matrix(rotation_between(rest_chord, target)) / model.bend_gain
+        start = rotvec_from_matrix(rotation_between(rest_chord, target)) / np.asarray(model.bend_gain)[..., None]
         x[:, 0], x[:, 1] = start[:, 0], start[:, 2]
 
-    def rotvecs(x: np.ndarray, reps: int = 1) -> tuple[np.ndarray, np.ndarray]:
-        tl, tt = np.tile(tw_l, reps), np.tile(tw_t, reps)
-        lum = np.stack([x[:, 0], tl, x[:, 1]], axis=-1)
-        tho = np.stack([ratio * x[:, 0] + x[:, 2], tt, ratio * x[:, 1] + x[:, 3]], axis=-1)
+    def rotvecs(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-segment lumbar and thoracic rotation vectors for unknowns x (..., B, 4)."""
+        lum = np.empty(x.shape[:-1] + (3,))
+        tho = np.empty(x.shape[:-1] + (3,))
+        lum[..., 0], lum[..., 1], lum[..., 2] = x[..., 0], tw_l, x[..., 1]
+        tho[..., 0], tho[..., 1], tho[..., 2] = ratio * x[..., 0] + x[..., 2], tw_t, ratio * x[..., 1] + x[..., 3]
         return lum, tho
 
-    def residual(x: np.ndarray, reps: int = 1) -> np.ndarray:
-        """Residuals for ``reps`` stacked copies of the batch (one call for many candidates)."""
-        lum, tho = rotvecs(x, reps)
-        pos, _ = _skull_base(model, _chain_rotations(model, lum, tho), np.tile(head_rel, (reps, 1, 1)))
-        prior = p.prior_weight_m * x[:, 2:]  # keep the thoracic bend near its share
-        return np.concatenate([pos - np.tile(target, (reps, 1)), prior], axis=1)  # (reps * B, 5)
+    def residual(x: np.ndarray) -> np.ndarray:
+        """Residuals (..., B, 5) for unknowns x (..., B, 4): many candidates in one call."""
+        lum, tho = rotvecs(x)
+        pos, _ = _skull_base(model, _chain_rotations(model, lum, tho), head_rel)
+        prior = p.prior_weight_m * x[..., 2:]  # keep the thoracic bend near its share
+        return np.concatenate([pos - target, prior], axis=-1)
 
-    eps = 1e-4
-    probes = np.concatenate([np.zeros((1, 4)), eps * np.eye(4)])  # base point and 4 finite differences
-    fracs = np.array([1.0, 0.5, 0.25])
+    fracs = _FRACS[:, None, None]
+    cols = np.arange(b)
     for _ in range(iterations):
-        r = residual((x[None] + probes[:, None]).reshape(-1, 4), 5).reshape(5, b, 5)
+        r = residual(x[None] + _PROBES[:, None])  # (5, B, 5): base point and 4 finite differences
         r0 = r[0]
-        jac = np.moveaxis((r[1:] - r0) / eps, 0, -1)  # (B, 5, 4)
+        jac = np.moveaxis((r[1:] - r0) / _EPS, 0, -1)  # (B, 5, 4)
         jt = np.swapaxes(jac, 1, 2)
-        step = np.linalg.solve(jt @ jac + p.damping * np.eye(4), -np.einsum("bij,bj->bi", jt, r0)[..., None])[..., 0]
+        step = np.linalg.solve(jt @ jac + p.damping * _EYE4, -np.einsum("bij,bj->bi", jt, r0)[..., None])[..., 0]
         # backtracking: the full, half or quarter step, whichever leaves the smallest residual
-        cands = x[None] + fracs[:, None, None] * step[None]
-        cost = np.sum(residual(cands.reshape(-1, 4), 3).reshape(3, b, 5) ** 2, axis=-1)  # (3, B)
+        cands = x[None] + fracs * step[None]
+        cost = np.sum(residual(cands) ** 2, axis=-1)  # (3, B)
         best = np.argmin(cost, axis=0)
-        improved = cost[best, np.arange(b)] < np.sum(r0**2, axis=-1)
-        x = np.where(improved[:, None], cands[best, np.arange(b)], x)
+        improved = cost[best, cols] < np.sum(r0**2, axis=-1)
+        x = np.where(improved[:, None], cands[best, cols], x)
 
     if warm is not None:
         warm.x = x
     lum, tho = rotvecs(x)
     chain = _chain_rotations(model, lum, tho)
     _, neck_rv = _skull_base(model, chain, head_rel)
-    local_rot[:, model.lt_index[:N_LUMBAR]] = matrix_from_rotvec(lum)[:, None]
-    local_rot[:, model.lt_index[N_LUMBAR:]] = matrix_from_rotvec(tho)[:, None]
-    cerv = matrix_from_rotvec(neck_rv[:, None, :] * model.cervical_weights[None, :, None])
-    local_rot[:, model.cervical_index] = cerv
+    nl = N_LUMBAR
+    nc = len(model.cervical_weights)
+    rv = np.empty((b, 2 + nc + 1, 3))
+    rv[:, 0], rv[:, 1] = lum, tho
+    rv[:, 2:2 + nc] = neck_rv[:, None, :] * model.cervical_weights[:, None]
+    rv[:, -1] = neck_rv * model.cervical_weights.sum()
+    m = matrix_from_rotvec(rv)  # lumbar, thoracic, cervical joints, vc1 relative to vt1
+    local_rot[:, model.lt_index[:nl]] = m[:, 0:1]
+    local_rot[:, model.lt_index[nl:]] = m[:, 1:2]
+    local_rot[:, model.cervical_index] = m[:, 2:2 + nc]
     vt1_rel = chain[:, -1]
-    vc1_rel = vt1_rel @ matrix_from_rotvec(neck_rv * model.cervical_weights.sum())
+    vc1_rel = vt1_rel @ m[:, -1]
     local_rot[:, model.skullbase] = np.swapaxes(vc1_rel, -1, -2) @ head_rel
-    vt1_in_root = model.vl5_offset + np.einsum("bkij,kj->bi", chain[:, :-1], model.offsets[: N_LUMBAR + N_THORACIC - 1])
+    vt1_in_root = model.vl5_offset + np.einsum("...kij,...kj->...i", chain[:, :-1],
+                                               model.offsets[..., : N_LUMBAR + N_THORACIC - 1, :])
     vt1_pos = root_pos + np.einsum("bij,bj->bi", root_rot, vt1_in_root)
     return root_rot @ vt1_rel, vt1_pos
