@@ -1,31 +1,29 @@
-"""The live tick path: unchanged against the reference recorded before the batching
-work (tests/tick_reference.py), and B avatars of one skeleton solved in one call equal
-each solved alone."""
+"""The live tick path: the same result as solving the whole recording offline, and B
+avatars of one skeleton solved in one call equal each solved alone."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+import tick_helpers as tr
 
-import tick_reference as tr
 from avatar_server.solvers.natural import NaturalSolver
+from avatar_server.transforms import quat_from_matrix
 
 TOL = 1e-9
 
 
-@pytest.fixture(scope="module")
-def reference():
-    return np.load(tr.REFERENCE)
-
-
-@pytest.mark.parametrize("scenario", [*tr.RECORDINGS, "batch3"])
-def test_tick_path_matches_reference(reference, scenario):
-    name, solver, ticks, ctx = next(s for s in tr.scenarios() if s[0] == scenario)
-    got = tr.run(solver, ticks, ctx)
-    for key, value in got.items():
-        want = reference[f"{name}/{key}"]
-        assert value.shape == want.shape, key
-        assert np.abs(value.astype(float) - want.astype(float)).max() <= TOL, (name, key)
+@pytest.mark.parametrize("name", tr.RECORDINGS)
+def test_tick_path_equals_the_offline_solve(name):
+    """What the daemon shows live (one tick at a time) is what `solve` writes offline."""
+    frames, skel, mounts, floor = tr.load(name)
+    offline = NaturalSolver(skel, mounts, floor).solve_sequence(frames)
+    live = tr.run(NaturalSolver(skel, mounts, floor), [tr.take(frames, [i]) for i in range(len(frames))], None)
+    assert np.abs(live["root"][:, 0] - offline.root_pos_m).max() <= TOL
+    assert np.array_equal(live["posture"][:, 0], offline.posture)
+    got = live["quat"][:, 0]
+    want = quat_from_matrix(offline.local_rot[:: tr.QUAT_STRIDE])
+    assert np.abs(np.abs(np.sum(got * want, axis=-1)) - 1).max() <= TOL
 
 
 def test_batched_equals_alone():

@@ -20,7 +20,7 @@ from .fingers import HandGeometry, solve_fingers
 from .legs import LegGeometry
 from .natural_arms import NaturalArmParams, solve_arm_natural
 from .natural_legs import NaturalLegParams, NaturalLegs
-from .natural_spine import NaturalSpineParams, SpineModel, SpineWarmStart, solve_spine_natural
+from .natural_spine import NaturalSpineParams, SpineModel, solve_spine_natural
 from .paper import _merge_valid, hold_invalid
 from .pose import KneelStyle, Pose
 
@@ -61,12 +61,10 @@ class NaturalSolver:
         self.legs = NaturalLegs(LegGeometry(self.skeleton), self.leg_params)
         self._last_good: SensorFrames | None = None
         self._context: np.ndarray | None = None
-        self._spine_warm = SpineWarmStart()
 
     def reset(self, n_avatars: int = 1) -> None:
         self.legs.reset(n_avatars)
         self._last_good = None
-        self._spine_warm = SpineWarmStart()
 
     def set_context(self, context: dict, avatars: slice | np.ndarray | int = slice(None), n_avatars: int = 1) -> None:
         """Apply a context message ({"casualty_nearby": bool, "weapon_drawn": bool})."""
@@ -85,7 +83,7 @@ class NaturalSolver:
                     np.full(b, KneelStyle.MEDICAL, dtype=np.int64), np.zeros((b, 2), dtype=bool))
 
     def _finish(self, pose: Pose, frames: SensorFrames, seg_rot: np.ndarray, seg_pos: np.ndarray, sol,
-                posture: np.ndarray, style: np.ndarray, warm: SpineWarmStart | None = None) -> Pose:
+                posture: np.ndarray, style: np.ndarray) -> Pose:
         joints = self.legs.geom.joints
         for k in range(2):
             pose.local_rot[:, joints[k]] = sol.local[:, k]
@@ -95,7 +93,7 @@ class NaturalSolver:
         root_rot = seg_rot[:, Role.PELVIS]
         pose.local_rot[:, 0] = root_rot
         vt1_rot, vt1_pos = solve_spine_natural(self.spine, root_rot, pose.root_pos_m, seg_rot[:, Role.HEAD],
-                                               seg_pos[:, Role.HEAD], pose.local_rot, warm)
+                                               seg_pos[:, Role.HEAD], pose.local_rot)
         for k, (arm, role) in enumerate(zip(self.arms, (Role.LEFT_HAND, Role.RIGHT_HAND), strict=True)):
             pose.reached[:, k] = solve_arm_natural(arm, vt1_rot, vt1_pos, seg_pos[:, role], seg_rot[:, role],
                                                    pose.local_rot, self.arm_params)
@@ -114,7 +112,7 @@ class NaturalSolver:
         pose = self._new_pose(len(frames))
         sol, posture, style = self.legs.solve(seg_rot[:, Role.PELVIS], seg_pos[:, Role.PELVIS], self.floor_y_m,
                                               merged.t_s, self._context_for(len(frames)))
-        return self._finish(pose, merged, seg_rot, seg_pos, sol, posture, style, self._spine_warm)
+        return self._finish(pose, merged, seg_rot, seg_pos, sol, posture, style)
 
     def solve_sequence(self, frames: SensorFrames, context: np.ndarray | None = None) -> Pose:
         """F consecutive frames of one avatar from a fresh state; context (F,) kneel style per

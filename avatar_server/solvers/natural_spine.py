@@ -37,14 +37,6 @@ class NaturalSpineParams:
     prior_weight_m: float = 0.05  # how strongly (m of skull-base error per rad) the bend prior holds
     damping: float = 1e-5  # Levenberg-Marquardt damping (m^2 per rad^2)
     iterations: int = 4
-    warm_iterations: int = 2  # steps per tick when starting from the previous tick's solution
-
-
-@dataclass
-class SpineWarmStart:
-    """The previous tick's bend unknowns (B, 4), kept by a live solver per avatar."""
-
-    x: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -139,15 +131,13 @@ def solve_spine_natural(
     head_rot: np.ndarray,
     skullbase_target: np.ndarray,
     local_rot: np.ndarray,
-    warm: SpineWarmStart | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Fill ``local_rot`` (B, J, 3, 3) for the spine, neck and skull base; returns vt1's
     world rotation (B, 3, 3) and position (B, 3).
 
-    ``warm``: per-avatar state of a live stream; when it holds the previous tick's
-    solution for the same B avatars, the solve starts from it and takes
-    ``warm_iterations`` steps (the pose moves little between ticks), and it is
-    updated with this tick's solution."""
+    Stateless on purpose: every tick starts from the same even bend, so the live path
+    gives exactly the offline result (a warm start from the previous tick saved time
+    but let solutions drift along different branches, up to 12 cm in 1,000 ticks)."""
     p = model.params
     b = len(root_pos)
     rt = np.swapaxes(root_rot, -1, -2)
@@ -161,14 +151,10 @@ def solve_spine_natural(
     # unknowns: per-segment lumbar bend (x, z); thoracic = ratio * lumbar + its own (x, z)
     ratio = p.thoracic_bend_ratio
     iterations = p.iterations
-    if warm is not None and warm.x is not None and len(warm.x) == b:
-        x = warm.x.copy()
-        iterations = p.warm_iterations
-    else:
-        x = np.zeros((b, 4))
-        rest_chord, _ = _skull_base(model, _chain_rotations(model, np.zeros((b, 3)), np.zeros((b, 3))), head_rel)
-        start = rotvec_from_matrix(rotation_between(rest_chord, target)) / np.asarray(model.bend_gain)[..., None]
-        x[:, 0], x[:, 1] = start[:, 0], start[:, 2]
+    x = np.zeros((b, 4))
+    rest_chord, _ = _skull_base(model, _chain_rotations(model, np.zeros((b, 3)), np.zeros((b, 3))), head_rel)
+    start = rotvec_from_matrix(rotation_between(rest_chord, target)) / np.asarray(model.bend_gain)[..., None]
+    x[:, 0], x[:, 1] = start[:, 0], start[:, 2]
 
     def rotvecs(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-segment lumbar and thoracic rotation vectors for unknowns x (..., B, 4)."""
@@ -200,8 +186,6 @@ def solve_spine_natural(
         improved = cost[best, cols] < np.sum(r0**2, axis=-1)
         x = np.where(improved[:, None], cands[best, cols], x)
 
-    if warm is not None:
-        warm.x = x
     lum, tho = rotvecs(x)
     chain = _chain_rotations(model, lum, tho)
     _, neck_rv = _skull_base(model, chain, head_rel)
