@@ -17,11 +17,11 @@ from ..sensors import Role, SensorFrames
 from ..skeleton import Skeleton
 from .arms import ArmGeometry
 from .fingers import HandGeometry, solve_fingers
+from .inputs import HeldSamples, hold_invalid
 from .legs import LegGeometry
 from .natural_arms import NaturalArmParams, solve_arm_natural
 from .natural_legs import NaturalLegParams, NaturalLegs
 from .natural_spine import NaturalSpineParams, SpineModel, solve_spine_natural
-from .paper import _merge_valid, hold_invalid
 from .pose import KneelStyle, Pose
 
 NO_CONTEXT = -1
@@ -59,12 +59,12 @@ class NaturalSolver:
         self.arms = (ArmGeometry(self.skeleton, "l"), ArmGeometry(self.skeleton, "r"))
         self.hands = (HandGeometry(self.skeleton, "l"), HandGeometry(self.skeleton, "r"))
         self.legs = NaturalLegs(LegGeometry(self.skeleton), self.leg_params)
-        self._last_good: SensorFrames | None = None
+        self._held = HeldSamples()
         self._context: np.ndarray | None = None
 
     def reset(self, n_avatars: int = 1) -> None:
         self.legs.reset(n_avatars)
-        self._last_good = None
+        self._held.reset()
 
     def set_context(self, context: dict, avatars: slice | np.ndarray | int = slice(None), n_avatars: int = 1) -> None:
         """Apply a context message ({"casualty_nearby": bool, "weapon_drawn": bool})."""
@@ -102,12 +102,7 @@ class NaturalSolver:
 
     def solve(self, frames: SensorFrames) -> Pose:
         """One tick for B avatars (frames' leading axis)."""
-        if self._last_good is not None and len(self._last_good) == len(frames):
-            merged = _merge_valid(frames, self._last_good)
-        else:
-            merged = frames
-        merged = hold_invalid(merged)
-        self._last_good = merged
+        merged = self._held.update(frames)
         seg_rot, seg_pos = segment_frames(merged, self.mounts)
         pose = self._new_pose(len(frames))
         sol, posture, style = self.legs.solve(seg_rot[:, Role.PELVIS], seg_pos[:, Role.PELVIS], self.floor_y_m,

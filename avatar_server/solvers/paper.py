@@ -16,32 +16,10 @@ from ..sensors import Role, SensorFrames
 from ..skeleton import Skeleton
 from .arms import ArmGeometry, shoulder_position, solve_arm_paper
 from .fingers import HandGeometry, solve_fingers
+from .inputs import HeldSamples, hold_invalid
 from .legs import KneelParams, LegGeometry, PaperLegs
 from .pose import KneelStyle, Pose
 from .spine import SpineGeometry, solve_spine_paper
-
-
-def hold_invalid(frames: SensorFrames) -> SensorFrames:
-    """Replace invalid or non-finite samples by the last good one of the same sensor
-    (before the first good one, by the first good one). Raises ValueError when a
-    sensor never has a good sample."""
-    pos = frames.position_m.copy()
-    ori = frames.orientation_wxyz.copy()
-    good = frames.valid & np.all(np.isfinite(pos), axis=-1) & np.all(np.isfinite(ori), axis=-1)
-    good &= np.linalg.norm(np.nan_to_num(ori), axis=-1) > 1e-6
-    n = len(frames)
-    for r in Role:
-        g = good[:, r]
-        if g.all():
-            continue
-        if not g.any():
-            raise ValueError(f"the {r.label} sensor has no valid sample")
-        idx = np.where(g, np.arange(n), -1)
-        idx = np.maximum.accumulate(idx)
-        idx[idx < 0] = np.argmax(g)
-        pos[:, r] = pos[idx, r]
-        ori[:, r] = ori[idx, r]
-    return SensorFrames(frames.t_s, pos, ori, good, np.nan_to_num(frames.grip))
 
 
 @dataclass
@@ -64,11 +42,11 @@ class PaperSolver:
         self.arms = (ArmGeometry(self.skeleton, "l"), ArmGeometry(self.skeleton, "r"))
         self.hands = (HandGeometry(self.skeleton, "l"), HandGeometry(self.skeleton, "r"))
         self.legs = PaperLegs(LegGeometry(self.skeleton), self.kneel)
-        self._last_good: SensorFrames | None = None
+        self._held = HeldSamples()
 
     def reset(self, n_avatars: int = 1) -> None:
         self.legs.reset(n_avatars)
-        self._last_good = None
+        self._held.reset()
 
     # --- stages ---------------------------------------------------------------
     # The legs run first: in the kneeling states they recompute the root so the
@@ -106,12 +84,7 @@ class PaperSolver:
 
     def solve(self, frames: SensorFrames) -> Pose:
         """One tick for B avatars (frames' leading axis). Invalid samples hold the last good one."""
-        if self._last_good is not None and len(self._last_good) == len(frames):
-            merged = _merge_valid(frames, self._last_good)
-        else:
-            merged = frames
-        merged = hold_invalid(merged)
-        self._last_good = merged
+        merged = self._held.update(frames)
         seg_rot, seg_pos = self._segments(merged)
         pose = self._new_pose(len(frames))
         sol = self.legs.solve(seg_rot[:, Role.PELVIS], seg_pos[:, Role.PELVIS], self.floor_y_m)
@@ -129,12 +102,3 @@ class PaperSolver:
         self._write_legs(pose, sol, posture)
         self._upper_body(pose, frames, seg_rot, seg_pos)
         return pose
-
-
-def _merge_valid(new: SensorFrames, last: SensorFrames) -> SensorFrames:
-    """Per sensor: the new sample where it is good, else the last good one."""
-    good = new.valid & np.all(np.isfinite(new.position_m), axis=-1) & np.all(np.isfinite(new.orientation_wxyz), axis=-1)
-    pos = np.where(good[..., None], new.position_m, last.position_m)
-    ori = np.where(good[..., None], new.orientation_wxyz, last.orientation_wxyz)
-    grip = np.where(np.isfinite(new.grip), new.grip, last.grip)
-    return SensorFrames(new.t_s, pos, ori, np.ones_like(new.valid), grip)
