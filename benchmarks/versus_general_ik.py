@@ -165,8 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     for clip, name, ratio, worse, d_mpjpe, r_batch in verdicts:
         ok = ratio >= SPEED_BAR and not worse
         ok_all &= ok
-        print(f"  {'PASS' if ok else 'FAIL'}  {clip[:29]:<30}{name:<9} {ratio:7.0f}x (batched {r_batch:5.0f}x)   MPJPE {d_mpjpe:+6.2f} cm"
-              + (f"   worse on: {', '.join(worse)}" if worse else ""))
+        verdict = "PASS" if ok else "FAIL"
+        print(f"  {verdict}  {clip[:29]:<30}{name:<9} {ratio:7.0f}x (batched {r_batch:5.0f}x)"
+              f"   MPJPE {d_mpjpe:+6.2f} cm" + (f"   worse on: {', '.join(worse)}" if worse else ""))
     print()
     for name in ANALYTIC:
         rs = [v for v in verdicts if v[1] == name]
