@@ -153,7 +153,7 @@ def measure(skel, pose, t_s) -> dict:
     dec = ClientDecoder()
     dec.decode(encode_hello(Hello("bench", 0.0, (AvatarInfo.from_skeleton(1, "a", skel),))))
     sizes, keys, f32, quats, roots = [], [], [], [], []
-    t_enc = 0.0
+    t_enc = t_dec = 0.0
     for i in range(len(pose)):
         frame = AvatarFrame.from_pose(pose, i, float(t_s[i]), float(t_s[i]) + 0.002, local_quat=lq)
         t0 = time.perf_counter()
@@ -162,7 +162,10 @@ def measure(skel, pose, t_s) -> dict:
         data = sec.key if sec.delta is None else sec.delta
         sizes.append(len(data))
         keys.append(len(sec.key))
-        st = dec.decode(assemble_frame_message(i, 0.0, [data])).avatars[0]
+        msg = assemble_frame_message(i, 0.0, [data])
+        t0 = time.perf_counter()
+        st = dec.decode(msg).avatars[0]
+        t_dec += time.perf_counter() - t0
         quats.append(st.local_quat)
         roots.append(st.root_pos_m)
         f32.append(len(msgpack.packb([1, i, float(t_s[i]), float(t_s[i]) + 0.002, 0,
@@ -177,7 +180,7 @@ def measure(skel, pose, t_s) -> dict:
     header = len(assemble_frame_message(len(pose), 0.0, []))
     return {"n": len(pose), "ours": float(np.mean(sizes)), "hdr": header, "key": max(keys),
             "f32": float(np.mean(f32)), "vmc": float(np.mean(vmc)), "err_mm": err * 1e3,
-            "enc_us": t_enc / len(pose) * 1e6}
+            "enc_us": t_enc / len(pose) * 1e6, "dec_us": t_dec / len(pose) * 1e6}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -203,13 +206,13 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(r)
             print(f"  {name} @ {r['rate']:.0f} Hz done", file=sys.stderr)
     head = (f"{'clip':42s} {'Hz':>4s} {'frames':>6s} {'ours':>6s} {'+hdr':>6s} {'key':>5s} {'f32':>6s} "
-            f"{'vmc':>6s} {'f32/ours':>8s} {'vmc/ours':>8s} {'err mm':>6s} {'enc us':>6s}")
+            f"{'vmc':>6s} {'f32/ours':>8s} {'vmc/ours':>8s} {'err mm':>6s} {'enc us':>6s} {'dec us':>6s}")
     print(head)
     print("-" * len(head))
     for r in rows:
         print(f"{r['name']:42s} {r['rate']:4.0f} {r['n']:6d} {r['ours']:6.1f} {r['ours'] + r['hdr']:6.1f} "
               f"{r['key']:5d} {r['f32']:6.0f} {r['vmc']:6.0f} {r['f32'] / r['ours']:8.1f} "
-              f"{r['vmc'] / r['ours']:8.1f} {r['err_mm']:6.3f} {r['enc_us']:6.0f}")
+              f"{r['vmc'] / r['ours']:8.1f} {r['err_mm']:6.3f} {r['enc_us']:6.0f} {r['dec_us']:6.0f}")
     for label, sel in (("native rate", [r for r in rows if abs(r["rate"] - 120) > 1 or "cmu_131" in r["name"]]),
                        ("120 Hz", [r for r in rows if abs(r["rate"] - 120) <= 1])):
         if sel:
