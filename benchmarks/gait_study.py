@@ -9,8 +9,8 @@ parameters and their knees, ankles and toes replace the solved ones. Printed: pe
 and per kind of motion the knee / ankle / toe / MPJPE errors (cm), foot skating (cm/s,
 toes, while the true foot is planted) and the jitter ratio (solved / true), against the
 paper; and, with --trace, a frame-by-frame print of one clip: the pelvis height and
-sideways sway, the true toe heights and contacts against the solved toes' lift, and the
-ankle errors, to see the gait phase.
+sideways sway, the true toe heights and contacts against the solved toes' lift, the
+ankle errors and the knee bends (true / solved), to see the gait phase.
 Benchmark code: it may read ground truth; the solver never does.
 """
 
@@ -149,9 +149,13 @@ def trace(c: Clip, params: NaturalLegParams, every: int = 1) -> None:
     contact = foot_contact_mask(c.truth[:, feet], c.dt, c.floor_y)
     ank = [IX["l_ankle"], IX["r_ankle"]]
     err = 100 * np.linalg.norm(pts[:, ank] - c.truth[:, ank], axis=-1)
+    legs = (("l_hip", "l_knee", "l_ankle"), ("r_hip", "r_knee", "r_ankle"))
+    bend = [_knee_bend_deg(c.truth, names) for names in legs]
+    bend_s = [_knee_bend_deg(pts, names) for names in legs]
     moving = np.r_[np.zeros((1, 2), bool), np.linalg.norm(np.diff(sol.ball, axis=0), axis=-1) > 1e-6]
     print(f"trace {c.name}: pelvis y (cm), sideways velocity (cm/s, left +), true toe contact L R "
-          "(#), solved swing L R (~), ankle error L R (cm), true / solved ankle forward of pelvis (cm)")
+          "(#), solved swing L R (~), ankle error L R (cm), true / solved ankle forward of pelvis (cm), "
+          "true / solved knee bend L R (deg)")
     fwd = np.stack([np.sin(yaw), np.zeros_like(yaw), np.cos(yaw)], -1)
     for i in range(0, len(pts), every):
         tf = [np.dot(c.truth[i, a] - pel[i], fwd[i]) * 100 for a in ank]
@@ -160,7 +164,16 @@ def trace(c: Clip, params: NaturalLegParams, every: int = 1) -> None:
             "".join("~" if moving[i, k] else "_" for k in range(2))
         print(f"{i:4d} {c.t_s[i]:6.2f} y {100 * (pel[i, 1] - c.floor_y):6.1f} sway {100 * side[i]:6.1f}  {marks}"
               f"  err {err[i, 0]:5.1f} {err[i, 1]:5.1f}  fwdT {tf[0]:6.1f} {tf[1]:6.1f}"
-              f"  fwdS {sf[0]:6.1f} {sf[1]:6.1f}")
+              f"  fwdS {sf[0]:6.1f} {sf[1]:6.1f}  bendT {bend[0][i]:5.1f} {bend[1][i]:5.1f}"
+              f"  bendS {bend_s[0][i]:5.1f} {bend_s[1][i]:5.1f}")
+
+
+def _knee_bend_deg(pts: np.ndarray, names: tuple[str, str, str]) -> np.ndarray:
+    """(F,) angle between thigh and shank (0: the straight leg), deg."""
+    hip, knee, ankle = (pts[:, IX[n]] for n in names)
+    a, b = knee - hip, ankle - knee
+    cos = np.sum(a * b, -1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-12)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
 def main(argv: list[str] | None = None) -> int:

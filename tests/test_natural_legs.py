@@ -104,6 +104,42 @@ def test_walking_forward_alternates_steps_planted_feet_fixed_and_keep_up(geom):
     assert hip_ankle.max() < 0.8
 
 
+def _knee_bend_deg(geom, sol):
+    """(F, 2) angle between thigh and shank (0: in line, the straight leg)."""
+    thigh = sol.knee - sol.hip
+    shank = _ankles(geom, sol) - sol.knee
+    cos = np.sum(thigh * shank, -1) / np.linalg.norm(thigh, axis=-1) / np.linalg.norm(shank, axis=-1)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def test_standing_tall_the_legs_go_straight_on_flat_or_lifted_heels(geom):
+    # the rest skeleton stands with its knees a little bent; hips as high as the straight
+    # leg reaches the flat foot, or a little higher: straight legs (no forward knee bend),
+    # balls on the floor, a leg short of the flat foot lifting its heel instead
+    legs, sol, _, _, _, _ = _run(geom, np.tile(_root0(geom), (60, 1)))
+    assert _knee_bend_deg(geom, sol).min() > 10.0
+    dims = legs._rules.dims
+    straight = float(dims.thigh_len[0] + dims.shank_len[0])
+    tall = straight - float(np.linalg.norm(sol.hip[0, 0] - _ankles(geom, sol)[0, 0]))  # about 1 cm
+    heel = []
+    for rise in (tall, tall + 0.01, tall + 0.02):
+        pos = np.tile(_root0(geom), (60, 1))
+        pos[:, 1] += rise
+        _, sol, _, _, _, _ = _run(geom, pos)
+        assert _knee_bend_deg(geom, sol).max() < 3.0, rise
+        assert np.abs(sol.ball[..., 1] - FLOOR).max() < 1e-3
+        heel.append(_ankles(geom, sol)[:, :, 1].mean())
+    assert heel[0] < heel[1] < heel[2]
+
+
+def test_walking_knees_keep_their_gait_bend(geom):
+    legs, sol, _, _, _, _ = _run(geom, _walk(geom))
+    bend = _knee_bend_deg(geom, sol)[120:]  # at walking speed
+    p = legs.params
+    assert bend.min() > p.gait_knee_bend_deg - 0.5
+    assert bend.max() >= p.gait_knee_bend_deg + 0.5 * p.swing_knee_bend_deg  # more while a foot swings
+
+
 def test_turning_in_place_steps_to_the_new_heading(geom):
     n = 240
     yaw = np.radians(np.clip(np.arange(n) * DT / 1.5, 0, 1) * 90.0)

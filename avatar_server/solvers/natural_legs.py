@@ -8,6 +8,13 @@ The rules (parameters: :class:`NaturalLegParams`; what each bought: docs/solvers
 - **Root**: the root stays where the pelvis sensor puts it, always. Legs reach down to
   the feet by two-bone IK; a leg that cannot reach is as straight as it gets and points
   at its foot (a jump).
+- **Least knee bend**: a leg extends to at most the hip-ankle distance of a knee bent by
+  ``knee_bend_min_deg`` (0: thigh and shank in line, straighter than the rest skeleton,
+  whose knees are bent by about 18 degrees) when the pelvis is still, rising linearly with
+  the pelvis speed to ``gait_knee_bend_deg`` at ``gait_speed_m_s`` (people walk and run on
+  bent knees), plus ``swing_knee_bend_deg`` x sin(pi x swing progress) times that ramp on
+  a swinging leg. A planted foot the leg cannot reach flat lifts its heel about the ball
+  (toe-off) rather than the knee bending more: standing tall the legs are straight.
 - **Planted feet**: each foot has a planted ball-of-foot position on the floor and a
   heading. While planted it does not move at all (no skating).
 - **Neutral place** of a foot: under its hip at the rest stance (plus
@@ -41,9 +48,10 @@ The rules (parameters: :class:`NaturalLegParams`; what each bought: docs/solvers
   these steps and an overstretched leg (``gait_overstretch``) step; without a minimum for
   ``gait_hold_periods`` periods the trigger rules above take over again.
 - **Crouch**: the feet stay planted and the knees bend by IK towards the feet's
-  direction (``knee_out_deg`` outwards); the feet stay flat until the ankle's
-  dorsiflexion reaches ``dorsi_max_deg``, then the heel rises about the ball (also when
-  the leg cannot reach the flat foot: toe-off), at most ``heel_pitch_max_deg``.
+  direction, ``knee_out_deg`` outwards when the pelvis is still, ``gait_knee_out_deg`` at
+  ``gait_speed_m_s`` and above (linear in the speed in between); the feet stay flat until
+  the ankle's dorsiflexion reaches ``dorsi_max_deg``, then the heel rises about the ball
+  (also when the leg cannot reach the flat foot: toe-off), at most ``heel_pitch_max_deg``.
 - **Knee down** (a leg's kneel weight 1): the knee rests on the floor
   (``knee_contact_m``) a thigh's length from the hip, the shank lies back along the
   floor, toes tucked (``kneel_toe_pitch_deg``). Entered when the hips are low enough for
@@ -88,7 +96,11 @@ class NaturalLegParams:
     stance_forward_m: float = 0.05  # ball forward of its rest place under the hip, heading frame (m)
     stance_width_m: float = 0.0  # ball outward of its rest place (m)
     foot_out_deg: float = 5.0  # toes turned out from the body's heading (deg)
-    knee_out_deg: float = 5.0  # knees point this much outward of the foot's heading (deg)
+    knee_out_deg: float = 20.0  # knees point this much outward of the foot's heading, standing still (deg)
+    gait_knee_out_deg: float = 0.0  # ... at gait speed and above (deg; in between: by speed)
+    knee_bend_min_deg: float = 0.0  # least knee bend standing still: 0 lets the leg go straight (deg)
+    gait_knee_bend_deg: float = 24.0  # least knee bend at gait speed and above (deg; by speed in between)
+    swing_knee_bend_deg: float = 30.0  # extra least bend at mid-swing (deg, times the same speed ramp)
     # velocity prediction
     velocity_tau_s: float = 0.10  # time constant of the smoothed pelvis velocity (s)
     land_lookahead_s: float = 0.15  # a step lands where the pelvis velocity carries neutral this long ahead (s)
@@ -118,7 +130,7 @@ class NaturalLegParams:
     gait_land_frac: float = 0.5  # a gait step lands this many step periods of velocity ahead of neutral
     run_speed_m_s: float = 1.6  # above this speed the minimum is mid-stance (running): that foot lifts next
     run_land_frac: float = 0.0  # running: the step lands this many periods of velocity ahead of neutral
-    run_land_early_s: float = 0.08  # running: the swinging foot lands this long before the next minimum (s)
+    run_land_early_s: float = 0.14  # running: the swinging foot lands this long before the next minimum (s)
     gait_hold_periods: float = 1.5  # without a bob minimum for this many periods, stepping falls back to triggers
     swing_catch_s: float = 0.08  # a gait foot still swinging when it should have landed lands within this (s)
     beat_lead_s: float = 0.0  # the steps of a predicted minimum are taken this long after it (s)
@@ -210,7 +222,7 @@ class _Rules:
         self.dims = dims
         self.u = [float(x) for x in dims.thigh_len]
         self.lo = [float(x) for x in dims.shank_len]
-        self.leg_len = [float(x) / 0.995 for x in dims.reach]  # straight (rest) hip-ankle distance
+        self.leg_len = [float(x) / 0.995 for x in dims.reach]  # rest-shape hip-ankle distance
         h2b = dims.hip_to_ball_rest
         side = (1.0, -1.0)
         self.stance = [(float(h2b[k, 0]) + side[k] * p.stance_width_m, float(h2b[k, 2]) + p.stance_forward_m)
@@ -218,11 +230,15 @@ class _Rules:
         self.a2b = [tuple(float(c) for c in geom.ankle_to_ball[k]) for k in range(2)]
         self.out = [math.radians(p.foot_out_deg) * side[k] for k in range(2)]
         self.kout = [math.radians(p.knee_out_deg) * side[k] for k in range(2)]
+        self.kout_gait = [math.radians(p.gait_knee_out_deg) * side[k] for k in range(2)]
         self.stand_h = geom.standing_hip_height
         self.kneel_h = min(self.u) + p.knee_contact_m + p.kneel_margin_m
         self.lie_cos = math.cos(math.radians(p.lie_tilt_deg))
         self.lie_exit_cos = math.cos(math.radians(p.lie_exit_tilt_deg))
         self.turn = math.radians(p.step_turn_deg)
+        self.bend0 = math.radians(p.knee_bend_min_deg)
+        self.bend1 = math.radians(p.gait_knee_bend_deg)
+        self.bend_swing = math.radians(p.swing_knee_bend_deg)
 
     # -- geometry helpers (scalar)
     def _neutral(self, k: int, hip, yaw: float, vx: float, vz: float, ahead_s: float) -> tuple[float, float, float]:
@@ -320,8 +336,8 @@ class _Rules:
     # -- one tick
     def tick(self, st: _Avatar, t: float, root_x: float, root_z: float, hips, yaw: float, up_cos: float,
              floor_y: float, ctx: int) -> tuple[list[float], int, int]:
-        """Advance one avatar to time t; returns (targets: bx, bz, lift, yaw, knee_yaw, kneel for
-        each leg (12 floats), posture, kneel style)."""
+        """Advance one avatar to time t; returns (targets: bx, bz, lift, yaw, knee_yaw, kneel,
+        least knee bend for each leg (14 floats), posture, kneel style)."""
         p = self.p
         hip_h = 0.5 * (hips[0][1] + hips[1][1]) - floor_y
         if not st.started:
@@ -409,6 +425,8 @@ class _Rules:
 
         # --- outputs
         out: list[float] = []
+        ramp = min(speed / max(p.gait_speed_m_s, 1e-6), 1.0)
+        bend = self.bend0 + (self.bend1 - self.bend0) * ramp
         for k, f in enumerate(feet):
             target = 1.0 if f.down else 0.0
             if first:
@@ -420,9 +438,14 @@ class _Rules:
                 bx, bz, fy, lift, s = self._swing_pose(k, f, st, t, hips, yaw)
                 if s >= 1.0:
                     f.x, f.z, f.yaw, f.swing, f.fixed = bx, bz, fy, False, None
+                    b = bend
+                else:
+                    b = bend + self.bend_swing * ramp * math.sin(math.pi * min(max(s, 0.0), 1.0))
             else:
                 bx, bz, fy, lift = f.x, f.z, f.yaw, 0.0
-            out += [bx, bz, lift, fy, fy + self.kout[k], _smooth(f.w)]
+                b = bend
+            kout = self.kout[k] + (self.kout_gait[k] - self.kout[k]) * ramp
+            out += [bx, bz, lift, fy, fy + kout, _smooth(f.w), b]
         if any_down:
             posture = Posture.KNEE_ON_GROUND
         elif hip_h < p.crouch_height * self.stand_h:
@@ -564,8 +587,9 @@ class NaturalLegs:
         return hips.tolist(), yaw.tolist(), root_rot[:, 1, 1].tolist(), root_pos[:, [0, 2]].tolist()
 
     def _targets(self, rows: np.ndarray) -> LegTargets:
-        r = rows.reshape(-1, 2, 6)
-        return LegTargets(r[..., :2].copy(), r[..., 2].copy(), r[..., 3].copy(), r[..., 4].copy(), r[..., 5].copy())
+        r = rows.reshape(-1, 2, 7)
+        return LegTargets(r[..., :2].copy(), r[..., 2].copy(), r[..., 3].copy(), r[..., 4].copy(), r[..., 5].copy(),
+                          r[..., 6].copy())
 
     def solve(self, root_rot: np.ndarray, root_pos: np.ndarray, floor_y: float, t_s: np.ndarray,
               kneel_style: np.ndarray) -> tuple[LegSolution, np.ndarray, np.ndarray]:
@@ -578,7 +602,7 @@ class NaturalLegs:
         hips, yaw, upc, rxz = self._inputs(root_rot, root_pos)
         t_l = np.asarray(t_s, dtype=float).tolist()
         ctx = np.asarray(kneel_style).tolist()
-        rows = np.empty((b, 12))
+        rows = np.empty((b, 14))
         posture = np.empty(b, dtype=np.int64)
         style = np.empty(b, dtype=np.int64)
         for i in range(b):
@@ -606,5 +630,5 @@ class NaturalLegs:
             rows[i], posture[i], style[i] = tick(st, t_l[i], rxz[i][0], rxz[i][1], hips[i], yaw[i], upc[i],
                                                  floor_y, int(ctx[i]))
         sol = solve_targets(self._rules.dims, root_rot, root_pos, floor_y,
-                            self._targets(np.asarray(rows, dtype=float).reshape(n, 12)), self.params)
+                            self._targets(np.asarray(rows, dtype=float).reshape(n, 14)), self.params)
         return sol, posture, style

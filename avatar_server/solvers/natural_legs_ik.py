@@ -48,9 +48,17 @@ class LegDims:
 
     @cached_property
     def reach(self) -> np.ndarray:
-        """(2,) longest hip-ankle distance the IK leg reaches (rest, knee straight), m."""
+        """(2,) just under the rest skeleton's hip-ankle distance (its knees are a little bent),
+        m: the reference of the stepping rules' overstretch. The IK legs reach further, up to
+        :meth:`span` of their least bend."""
         g = self.geom
         return 0.995 * np.linalg.norm(g.rest[g.joints[:, 2]] - g.rest[g.joints[:, 0]], axis=-1)
+
+    def span(self, bend: np.ndarray) -> np.ndarray:
+        """(..., 2) hip-ankle distance of each leg with its knee bent by ``bend`` rad (0:
+        thigh and shank in line, the straight leg)."""
+        u, lo = self.thigh_len, self.shank_len
+        return np.sqrt(u**2 + lo**2 + 2.0 * u * lo * np.cos(bend))
 
     @cached_property
     def shank_lean_rest(self) -> np.ndarray:
@@ -67,9 +75,10 @@ def foot_rotation(yaw: np.ndarray, pitch: np.ndarray) -> np.ndarray:
 
 
 def _heel_pitch(dims: LegDims, hip: np.ndarray, ball: np.ndarray, yaw: np.ndarray, knee_yaw: np.ndarray,
-                dorsi_max: float, pitch_max: float, iterations: int = 2) -> np.ndarray:
+                dorsi_max: float, pitch_max: float, span: np.ndarray, iterations: int = 2) -> np.ndarray:
     """(N, 2) heel lift (rad, pivoting about the ball) that keeps the ankle's dorsiflexion
-    within ``dorsi_max``: fixed-point iterations of pitch = shank lean - rest lean - limit."""
+    within ``dorsi_max``: fixed-point iterations of pitch = shank lean - rest lean - limit;
+    and that lets a leg of longest hip-ankle distance ``span`` (N, 2) reach its ball."""
     g = dims.geom
     u, lo = dims.thigh_len, dims.shank_len
     fwd = np.stack([np.sin(yaw), np.zeros_like(yaw), np.cos(yaw)], axis=-1)
@@ -92,7 +101,7 @@ def _heel_pitch(dims: LegDims, hip: np.ndarray, ball: np.ndarray, yaw: np.ndarra
     r = hip - ball - q0
     alpha = np.sum(r * q1, axis=-1)
     beta = np.sum(r * q2, axis=-1)
-    gamma = 0.5 * (np.sum(r * r, axis=-1) + np.sum(q1 * q1, axis=-1) - dims.reach**2)
+    gamma = 0.5 * (np.sum(r * r, axis=-1) + np.sum(q1 * q1, axis=-1) - span**2)
     rho = np.maximum(np.hypot(alpha, beta), 1e-9)
     phi = np.arctan2(beta, alpha)
     need = gamma > alpha  # too far with the foot flat (cos 0 = 1)
@@ -120,7 +129,9 @@ class LegTargets:
     ball_xz (N, 2, 2): planted or swinging ball-of-foot position on the floor plane;
     lift (N, 2): height of the ball above its floor position (m, swing arc);
     yaw (N, 2): foot heading (rad); knee_yaw (N, 2): heading the knee points to;
-    kneel (N, 2): 0 = foot on the floor, 1 = knee down (blend weight in between).
+    kneel (N, 2): 0 = foot on the floor, 1 = knee down (blend weight in between);
+    bend (N, 2): least knee bend (rad, 0 = thigh and shank in line): the leg extends to
+    at most the hip-ankle distance of that bend (:meth:`LegDims.span`).
     """
 
     ball_xz: np.ndarray
@@ -128,6 +139,7 @@ class LegTargets:
     yaw: np.ndarray
     knee_yaw: np.ndarray
     kneel: np.ndarray
+    bend: np.ndarray
 
 
 def body_frame(root_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -173,11 +185,12 @@ def solve_targets(dims: LegDims, root_rot: np.ndarray, root_pos: np.ndarray, flo
     ball[..., 2] = tg.ball_xz[..., 1]
     ball[..., 1] = floor_y + dims.ball_height + tg.lift
     kneel = tg.kneel
+    span = dims.span(tg.bend)
     need_heel = kneel < 1.0
     pitch_f = np.zeros((n, 2))
     if np.any(need_heel):
         pitch_f = _heel_pitch(dims, hip, ball, tg.yaw, tg.knee_yaw, np.radians(p.dorsi_max_deg),
-                              np.radians(p.heel_pitch_max_deg))
+                              np.radians(p.heel_pitch_max_deg), span)
     rf = foot_rotation(tg.yaw, pitch_f)
     ankle_f = ball - np.einsum("nkij,kj->nki", rf, g.ankle_to_ball)
     kdir_f = np.stack([np.sin(tg.knee_yaw), np.zeros((n, 2)), np.cos(tg.knee_yaw)], axis=-1)
@@ -208,7 +221,7 @@ def solve_targets(dims: LegDims, root_rot: np.ndarray, root_pos: np.ndarray, flo
     else:
         ankle_t, kdir, yaw_t = ankle_f, kdir_f, tg.yaw
     toe_rot = axis_rotation("y", yaw_t)
-    return two_bone_legs(g, root_rot, root_pos, hip, ankle_t, kdir, rf, toe_rot)
+    return two_bone_legs(g, root_rot, root_pos, hip, ankle_t, kdir, rf, toe_rot, span)
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -216,9 +229,10 @@ def _wrap(a: np.ndarray) -> np.ndarray:
 
 
 def two_bone_legs(g: LegGeometry, root_rot: np.ndarray, root_pos: np.ndarray, hip: np.ndarray, ankle: np.ndarray,
-                  knee_dir: np.ndarray, foot_rot: np.ndarray, toe_rot: np.ndarray) -> LegSolution:
+                  knee_dir: np.ndarray, foot_rot: np.ndarray, toe_rot: np.ndarray, span: np.ndarray) -> LegSolution:
     """Legs by two-bone IK: hip to ankle target, knee bending towards knee_dir (world,
-    (N, 2, 3)); the foot gets foot_rot and the toes toe_rot (world, (N, 2, 3, 3))."""
+    (N, 2, 3)); the foot gets foot_rot and the toes toe_rot (world, (N, 2, 3, 3)). A leg
+    extends to at most ``span`` (N, 2) m; a target further away it points at."""
     n = len(root_pos)
     local = np.broadcast_to(np.eye(3), (n, 2, 6, 3, 3)).copy()
     rt = np.swapaxes(root_rot, -1, -2)
@@ -228,8 +242,7 @@ def two_bone_legs(g: LegGeometry, root_rot: np.ndarray, root_pos: np.ndarray, hi
     for k in range(2):
         w = np.einsum("nij,nj->ni", rt, ankle[:, k] - hip[:, k])
         dist = np.linalg.norm(w, axis=-1)
-        flex, _ = hinge_angle_for_reach(g.thigh[k], g.shank[k], dist, KNEE_SIGN)
-        flex = np.maximum(flex, 0.0)
+        flex, _ = hinge_angle_for_reach(g.thigh[k], g.shank[k], np.minimum(dist, span[:, k]), KNEE_SIGN)
         w0 = bone_end(g.thigh[k], g.shank[k], flex, KNEE_SIGN)
         # the knee bends towards knee_dir: the hinge axis (+X) is knee_dir x leg direction
         side = np.cross(np.einsum("nij,nj->ni", rt, knee_dir[:, k]), w)
