@@ -22,7 +22,7 @@ import numpy as np
 
 from ..skeleton import Skeleton
 from ..transforms import matrix_from_rotvec, norm, rotation_between, rotvec_from_matrix, swing_twist
-from .spine import CERVICAL, LUMBAR_THORACIC
+from .spine import CERVICAL, SpineJoints
 
 N_LUMBAR = 5
 N_THORACIC = 12
@@ -40,21 +40,9 @@ class NaturalSpineParams:
 
 
 @dataclass(frozen=True)
-class SpineModel:
+class SpineModel(SpineJoints):
     skeleton: Skeleton
     params: NaturalSpineParams = field(default_factory=NaturalSpineParams)
-
-    @cached_property
-    def lt_index(self) -> np.ndarray:
-        return self.skeleton.indices(*LUMBAR_THORACIC)
-
-    @cached_property
-    def cervical_index(self) -> np.ndarray:
-        return self.skeleton.indices(*CERVICAL)
-
-    @cached_property
-    def skullbase(self) -> int:
-        return self.skeleton.index("skullbase")
 
     @cached_property
     def offsets(self) -> np.ndarray:

@@ -26,23 +26,32 @@ CERVICAL = ("vc7", "vc6", "vc5", "vc4", "vc3", "vc2", "vc1")
 SPINE_ITERATIONS = 4
 
 
-@dataclass(frozen=True)
-class SpineGeometry:
-    """Precomputed offsets of the spine chain of one skeleton (root frame, metres)."""
+class SpineJoints:
+    """Where the spine chain is in a skeleton; shared by the spine solvers' geometry
+    objects (each a dataclass with a ``skeleton`` field)."""
 
     skeleton: Skeleton
 
     @cached_property
     def lt_index(self) -> np.ndarray:
+        """vl5..vt1: the 17 lumbar and thoracic joints."""
         return self.skeleton.indices(*LUMBAR_THORACIC)
 
     @cached_property
     def cervical_index(self) -> np.ndarray:
+        """vc7..vc1."""
         return self.skeleton.indices(*CERVICAL)
 
     @cached_property
     def skullbase(self) -> int:
         return self.skeleton.index("skullbase")
+
+
+@dataclass(frozen=True)
+class SpineGeometry(SpineJoints):
+    """Precomputed offsets of the spine chain of one skeleton (root frame, metres)."""
+
+    skeleton: Skeleton
 
     @cached_property
     def vl5_offset(self) -> np.ndarray:
