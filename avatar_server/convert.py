@@ -7,7 +7,6 @@ never the clip's joints.
 
 from __future__ import annotations
 
-from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,7 @@ from .recording.format import RecordingHeader, SensorInfo, write_recording
 from .recording.frames import frames_from_samples
 from .sensors import Role, SensorSample
 from .skeleton import BodyDimensions
+from .timestamps import utc_now_iso
 
 CREDITS = {
     "cmu_": ("The data used in this project was obtained from mocap.cs.cmu.edu. "
@@ -88,7 +88,7 @@ def convert_file(input_path: Path, output_path: Path, *, bvh_scale: float | None
             header.mounts = typical_mounts()
     else:
         raise UsageError(f"{input_path}: expected a .bvh or .csv file, not {suffix or 'no extension'}")
-    header.created_utc = datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    header.created_utc = utc_now_iso()
     output_path.parent.mkdir(parents=True, exist_ok=True)
     write_recording(output_path, header, samples)
     return header, len(samples)

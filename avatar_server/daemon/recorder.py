@@ -15,13 +15,13 @@ replay source reproduces the session exactly.
 
 from __future__ import annotations
 
-import datetime as _dt
 import logging
 import time
 from pathlib import Path
 
 from ..recording.format import RecordingHeader, RecordingWriter, SensorInfo
 from ..sensors import SensorSample
+from ..timestamps import utc_now_iso
 from .config import RecordConfig
 from .scene import Avatar
 
@@ -47,7 +47,7 @@ def header_for(avatar: Avatar) -> RecordingHeader:
         floor_y_m=avatar.floor_y_m,
         source={"kind": "avatar-server", "avatar": avatar.name, "from": d.label,
                 "clock": "host monotonic seconds"},
-        created_utc=_dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        created_utc=utc_now_iso(),
     )
 
 
