@@ -13,12 +13,12 @@ import asyncio
 import json
 import subprocess
 import sys
-import threading
 
 import msgpack
 import numpy as np
 import pytest
 from avatar_client import AvatarClient, Frame, ProtocolMismatch, ServerError
+from daemon_thread import Daemon
 from websockets.asyncio.server import serve
 
 from avatar_server.cli import main
@@ -31,7 +31,6 @@ from avatar_server.daemon.config import (
     SourceConfig,
     TickConfig,
 )
-from avatar_server.daemon.server import running
 from avatar_server.offline import bundled_recordings_dir
 from avatar_server.skeleton import forward_kinematics
 from avatar_server.wire import ErrorCode, MsgType
@@ -39,50 +38,6 @@ from avatar_server.wire import ErrorCode, MsgType
 REC = bundled_recordings_dir()
 TOKEN = "client-test-token"
 TEST_TIMEOUT_S = 20.0
-
-
-class Daemon:
-    """A daemon running in a background thread: port, the server object, call(fn) on its loop."""
-
-    def __init__(self, config: Config) -> None:
-        self.config = config
-        self.ready = threading.Event()
-        self.error: BaseException | None = None
-        self.thread = threading.Thread(target=self._run, name="daemon", daemon=True)
-
-    def _run(self) -> None:
-        async def serve():
-            async with running(self.config) as srv:
-                self.srv, self.loop, self.stop = srv, asyncio.get_running_loop(), asyncio.Event()
-                self.ready.set()
-                await self.stop.wait()
-
-        try:
-            asyncio.run(serve())
-        except BaseException as e:  # noqa: BLE001 - reported to the test thread
-            self.error = e
-            self.ready.set()
-
-    def start(self) -> Daemon:
-        self.thread.start()
-        assert self.ready.wait(60), "the daemon did not start"
-        if self.error is not None:
-            raise self.error
-        return self
-
-    def call(self, fn, *args):
-        """Run fn(*args) on the daemon's loop thread and wait for it."""
-        done = threading.Event()
-        self.loop.call_soon_threadsafe(lambda: (fn(*args), done.set()))
-        assert done.wait(5)
-
-    def close(self) -> None:
-        self.loop.call_soon_threadsafe(self.stop.set)
-        self.thread.join(15)
-
-    @property
-    def url(self) -> str:
-        return f"ws://127.0.0.1:{self.srv.port}"
 
 
 @pytest.fixture(scope="module")

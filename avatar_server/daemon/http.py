@@ -1,8 +1,10 @@
-"""Plain HTTP routes on the websocket port: ``GET /healthz`` and ``GET /metrics``.
+"""Plain HTTP routes on the websocket port: ``GET /healthz``, ``GET /metrics`` and the
+browser viewer's files (``/``, ``/src/...``, ``/vendor/three/...``; :mod:`.web`).
 
 websockets calls ``process_request`` before the opening handshake; returning a
 response answers the request as plain HTTP, returning None goes on to the handshake.
-Any other path that is not a websocket upgrade gets websockets' own 426 reply.
+A websocket upgrade on any path goes on to the handshake; any other path gets a 404
+with a JSON body.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from websockets.datastructures import Headers
 from websockets.http11 import Request, Response
 
 from .metrics import Metrics
+from .web import WebFiles
 
 PROMETHEUS_CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 
@@ -26,9 +29,18 @@ def _response(status: HTTPStatus, body: bytes, content_type: str) -> Response:
     return Response(status.value, status.phrase, headers, body)
 
 
-def make_process_request(metrics: Metrics, health: Callable[[], dict]) -> Callable:
+def _json_error(status: HTTPStatus, message: str, path: str) -> Response:
+    body = json.dumps({"error": status.phrase.lower(), "message": message, "path": path}) + "\n"
+    return _response(status, body.encode(), "application/json")
+
+
+def _is_upgrade(request: Request) -> bool:
+    return "websocket" in request.headers.get("Upgrade", "").lower()
+
+
+def make_process_request(metrics: Metrics, health: Callable[[], dict], web: WebFiles | None = None) -> Callable:
     """The ``process_request`` hook: health is a callable giving the /healthz JSON
-    (with "ok": bool; a False answers 503)."""
+    (with "ok": bool; a False answers 503); web serves the viewer's files (None: no viewer)."""
 
     def process_request(connection: ServerConnection, request: Request) -> Response | None:
         path = request.path.split("?", 1)[0]
@@ -38,6 +50,11 @@ def make_process_request(metrics: Metrics, health: Callable[[], dict]) -> Callab
             return _response(status, (json.dumps(h) + "\n").encode(), "application/json")
         if path == "/metrics":
             return _response(HTTPStatus.OK, metrics.render().encode(), PROMETHEUS_CONTENT_TYPE)
-        return None
+        if _is_upgrade(request):
+            return None
+        found = web.get(path) if web is not None else None
+        if found is not None:
+            return _response(found.status, found.body, found.content_type)
+        return _json_error(HTTPStatus.NOT_FOUND, "no such page; the websocket, /, /healthz and /metrics are here", path)
 
     return process_request

@@ -59,6 +59,7 @@ from .recorder import SessionRecorder
 from .replay import ReplaySource
 from .scene import Avatar, Scene
 from .sources import SourceData, load_live_source, load_source
+from .web import WebFiles
 
 log = logging.getLogger("avatar_server.daemon")
 
@@ -94,6 +95,7 @@ class AvatarServer:
         self._stopped = False
         self._stopping = False
         self.started_s = clock()
+        self.web = WebFiles()
 
     # --- start and stop -----------------------------------------------------------------
 
@@ -112,7 +114,7 @@ class AvatarServer:
         lim = cfg.limits
         self.ws = await serve(
             self._handle, cfg.server.host, cfg.server.port,
-            process_request=make_process_request(self.metrics, self.health),
+            process_request=make_process_request(self.metrics, self.health, self.web),
             compression=None,  # quantized pose bytes barely compress; deflate costs CPU and ~50 KiB per client
             max_size=lim.max_message_bytes * HARD_MESSAGE_CAP_FACTOR,
             max_queue=16,
@@ -122,6 +124,7 @@ class AvatarServer:
             server_header=f"avatar-server/{__version__}",
             logger=logging.getLogger("avatar_server.daemon.websockets"),
         )
+        self.web.log_status()
         for aid in list(self.scene.avatars):
             self._start_source(self.scene.avatars[aid])
         self._loop_task = asyncio.get_running_loop().create_task(self.loop.run(), name="solve-loop")
