@@ -5,6 +5,7 @@ folder), and a page at / that says what to run when the files or three.js are mi
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 from http import HTTPStatus
 from pathlib import Path
@@ -103,7 +104,7 @@ def test_the_daemon_serves_the_viewer_and_404s_everything_else_while_websockets_
             for path in ("/src/../index.html", "/vendor/three/package.json", "/clients/web/index.html", "/nope"):
                 status, headers, body = await http_get(srv.port, path)
                 assert status == 404 and headers["Content-Type"] == "application/json", path
-                assert '"error": "not found"' in body and path in body
+                assert json.loads(body)["error"].startswith(f"not found: {path} ")
             for path in ("/", "/anything"):  # a websocket upgrade on any path is the protocol
                 async with connect(f"ws://127.0.0.1:{srv.port}{path}", compression=None) as ws:
                     assert (await asyncio.wait_for(ws.recv(), 10))[:2] == b"\x92\x00"

@@ -29,9 +29,8 @@ def _response(status: HTTPStatus, body: bytes, content_type: str) -> Response:
     return Response(status.value, status.phrase, headers, body)
 
 
-def _json_error(status: HTTPStatus, message: str, path: str) -> Response:
-    body = json.dumps({"error": status.phrase.lower(), "message": message, "path": path}) + "\n"
-    return _response(status, body.encode(), "application/json")
+def _json_error(status: HTTPStatus, message: str) -> Response:
+    return _response(status, (json.dumps({"error": message}) + "\n").encode(), "application/json")
 
 
 def _is_upgrade(request: Request) -> bool:
@@ -55,6 +54,7 @@ def make_process_request(metrics: Metrics, health: Callable[[], dict], web: WebF
         found = web.get(path) if web is not None else None
         if found is not None:
             return _response(found.status, found.body, found.content_type)
-        return _json_error(HTTPStatus.NOT_FOUND, "no such page; the websocket, /, /healthz and /metrics are here", path)
+        return _json_error(HTTPStatus.NOT_FOUND, f"not found: {path} (the viewer is at /; the websocket, /healthz "
+                                                 "and /metrics are on this port too)")
 
     return process_request

@@ -38,6 +38,8 @@ export class AvatarView {
     this.nodes = null; // joint index -> the mesh's node, once body.glb is loaded
     this.meshRoot = null;
     this.meshError = null;
+    this.meshLoading = null;
+    this.disposed = false;
     this.latest = null; // {seq, t_send_s, state, worldPos, worldQuat}
     this.buildStick();
     this.buildLabel();
@@ -67,8 +69,21 @@ export class AvatarView {
     this.group.add(this.label);
   }
 
-  /** Load the body mesh (a GLTFLoader and the URL); on failure the stick figure stays. */
-  async loadMesh(loader, url) {
+  /**
+   * Load the body mesh (a GLTFLoader and the URL), once: a second call while it loads or after
+   * it loaded gets the same promise. On failure the stick figure stays and a later call tries again.
+   */
+  loadMesh(loader, url) {
+    if (!this.meshLoading) {
+      this.meshLoading = this.load(loader, url).then((ok) => {
+        if (!ok) this.meshLoading = null;
+        return ok;
+      });
+    }
+    return this.meshLoading;
+  }
+
+  async load(loader, url) {
     let gltf;
     try {
       gltf = await loader.loadAsync(url);
@@ -76,6 +91,7 @@ export class AvatarView {
       this.meshError = `${url}: ${e.message ?? e}`;
       return false;
     }
+    if (this.disposed) return false;
     const json = gltf.parser.json;
     const byName = new Map();
     gltf.scene.traverse((obj) => {
@@ -95,6 +111,7 @@ export class AvatarView {
     });
     this.nodes = this.rig.names.map((name) => byName.get(name));
     this.meshRoot = gltf.scene;
+    this.meshError = null;
     this.group.add(gltf.scene);
     this.stick.visible = false;
     if (this.latest) this.poseMesh(this.latest.state);
@@ -155,6 +172,7 @@ export class AvatarView {
   }
 
   dispose() {
+    this.disposed = true;
     this.group.removeFromParent();
     this.label.element.remove();
     this.group.traverse((obj) => {

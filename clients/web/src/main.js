@@ -16,7 +16,8 @@ const COLORS = ['#4fc3f7', '#ffb74d', '#81c784', '#f06292', '#ba68c8', '#fff176'
 const STALE_AGE_MS = 100; // as the Python client: not valid, or the newest sample this old
 const WINDOW_S = 1.0; // rate and latency are over the last second of frames
 const PANEL_PERIOD_MS = 250;
-const FIT_WAIT_S = 1.5; // the first camera fit waits at most this long for every avatar's first frame
+const FIT_WAIT_S = 1.5;
+const MESH_RETRIES_S = [2, 5, 10]; // the first camera fit waits at most this long for every avatar's first frame
 export const TEST_JOINTS = ['l_radiocarpal', 'r_radiocarpal', 'l_elbow', 'r_elbow', 'l_knee', 'r_knee', 'skullbase'];
 
 const params = new URLSearchParams(window.location.search);
@@ -26,13 +27,19 @@ const url = params.get('ws') ?? websocketUrl(window.location);
 const panel = new Panel(document, { onReplay: sendReplay });
 let stage = null;
 try {
-  stage = new Stage(document.getElementById('scene'));
+  stage = new Stage(document.getElementById('scene'), { antialias: params.get('aa') !== '0' });
 } catch (e) {
   document.getElementById('scene').append(Object.assign(document.createElement('p'), {
     className: 'no-webgl', textContent: `No 3-D view (${e.message}); the panel below still shows the live data.`,
   }));
 }
 const loader = new GLTFLoader();
+const panelBox = document.getElementById('panel');
+const keepClearOfPanel = () => {
+  const r = panelBox.getBoundingClientRect();
+  stage?.setInset(r.right, r.bottom);
+};
+new ResizeObserver(keepClearOfPanel).observe(panelBox);
 
 /** Per avatar: the view, receipt times and latencies of the last second, and its replay state. */
 const avatars = new Map(); // id -> {view, color, recv: [t], e2e: [s], pipeline: [s], frames, lost: Set, replay, replayAt}
@@ -57,10 +64,20 @@ function addAvatar(info, index, old) {
     view, color, recv: [], e2e: [], pipeline: [], frames: 0, firstRecvS: null, lost: new Set(), replay: null, replayAt: null,
   };
   avatars.set(info.id, entry);
-  view.loadMesh(loader, `avatars/${info.id}/body.glb`).then((ok) => {
-    if (!ok) console.info(`showing ${info.name} as a stick figure: ${view.meshError}`);
-  });
+  loadMesh(view);
   return entry;
+}
+
+/** The avatar's body mesh; until it loads (or when the daemon has none: 404) a stick figure. */
+function loadMesh(view, attempt = 0) {
+  view.loadMesh(loader, `avatars/${view.info.id}/body.glb`).then((ok) => {
+    if (ok || view.disposed) return;
+    console.info(`showing ${view.info.name} as a stick figure: ${view.meshError}`);
+    // a daemon still building the mesh, or restarting, may answer later; a 404 will not change
+    if (attempt < MESH_RETRIES_S.length && !/\b404\b/.test(view.meshError)) {
+      setTimeout(() => loadMesh(view, attempt + 1), 1000 * MESH_RETRIES_S[attempt]);
+    }
+  });
 }
 
 function removeAvatar(id) {
@@ -95,7 +112,7 @@ function onHello(msg, tRecvS) {
     entry.lost.clear();
     entry.firstRecvS = null;
     setReplay(entry, info.replay, tRecvS);
-    if (!entry.view.nodes) entry.view.loadMesh(loader, `avatars/${info.id}/body.glb`);
+    if (!entry.view.nodes) loadMesh(entry.view);
   });
   refreshAvatarList();
 }
@@ -120,12 +137,23 @@ function onFrame(msg, tRecvS) {
     trim(a.recv, [a.pipeline, a.e2e], tRecvS);
   }
   if (!fitted && stage && avatars.size) {
-    const posed = [...avatars.values()].filter((a) => a.view.latest);
+    const posed = posedJoints();
     if (posed.length === avatars.size || (posed.length && tRecvS - helloAtS > FIT_WAIT_S)) {
-      stage.fit(posed.map((a) => a.view.latest.worldPos));
+      stage.fit(posed);
       fitted = true;
     }
   }
+}
+
+/** The newest world joint positions of every avatar that has had a frame. */
+function posedJoints() {
+  return [...avatars.values()].filter((a) => a.view.latest).map((a) => a.view.latest.worldPos);
+}
+
+function frameAll() {
+  if (!stage) return;
+  stage.fit(posedJoints());
+  stage.following = true;
 }
 
 function onEvent(ev, tRecvS) {
@@ -232,10 +260,9 @@ setInterval(() => {
   updateStatus();
 }, PANEL_PERIOD_MS);
 
+if (stage) stage.subject = posedJoints;
 document.addEventListener('keydown', (e) => {
-  if (e.key === 'f' && stage && e.target === document.body) {
-    stage.fit([...avatars.values()].filter((a) => a.view.latest).map((a) => a.view.latest.worldPos));
-  }
+  if ((e.key === 'f' || e.key === 'F') && e.target === document.body) frameAll();
 });
 
 // --- the test hook -----------------------------------------------------------------------------
@@ -246,6 +273,7 @@ window.avatarViewer = Object.freeze({
   /** Connection counters: connects, hellos (one per (re)connection), frames, bytes, decodeErrors, resyncs, ... */
   get stats() { return { ...conn.stats }; },
   get renders() { return stage ? stage.frames : 0; },
+  get fps() { return stage ? stage.fps : 0; },
   get hasWebGL() { return stage !== null; },
   /** [{id, name, frames, mesh (body.glb loaded), meshError, replay (extrapolated to now or null)}] */
   avatars() {
@@ -275,9 +303,8 @@ window.avatarViewer = Object.freeze({
     return a ? avatarRow(a, nowS()) : null;
   },
   get hello() { return hello; },
-  fit() {
-    stage?.fit([...avatars.values()].filter((a) => a.view.latest).map((a) => a.view.latest.worldPos));
-  },
+  /** Frame every avatar and follow them again (the F key). */
+  fit: frameAll,
 });
 
 conn.start();

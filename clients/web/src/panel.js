@@ -4,6 +4,7 @@
 // main.js feeds it numbers and gets the user's replay actions back through onReplay.
 
 const REPLAY_RATES = [0.25, 0.5, 1, 2, 4, 8];
+const SENSOR_BADGES = [['head', 'H'], ['pelvis', 'P'], ['left_hand', 'L'], ['right_hand', 'R']];
 const ALL = 'all';
 
 function el(tag, props = {}, ...children) {
@@ -50,13 +51,15 @@ export class Panel {
     this.rows.replaceChildren();
     this.rowById.clear();
     for (const a of avatars) {
+      const sensors = new Map(SENSOR_BADGES.map(([name, text]) => [name, el('span', { className: 'sensor', textContent: text })]));
       const cells = {
-        rate: el('td', { className: 'num' }), latency: el('td', { className: 'num' }),
-        posture: el('td'), stale: el('td', { className: 'stale' }),
+        rate: el('td', { className: 'num' }), e2e: el('td', { className: 'num' }), pipeline: el('td', { className: 'num' }),
+        posture: el('td'), stale: el('td', { className: 'sensors' }, ...sensors.values()), sensors,
       };
       const swatch = el('span', { className: 'swatch' });
       swatch.style.background = a.color;
-      const tr = el('tr', {}, el('td', { className: 'name' }, swatch, a.name), cells.rate, cells.latency, cells.posture, cells.stale);
+      const tr = el('tr', {}, el('td', { className: 'name' }, swatch, a.name), cells.rate, cells.e2e, cells.pipeline, cells.posture,
+        cells.stale);
       tr.dataset.avatar = String(a.id);
       this.rows.append(tr);
       this.rowById.set(a.id, cells);
@@ -68,11 +71,14 @@ export class Panel {
     const c = this.rowById.get(id);
     if (!c) return;
     c.rate.textContent = row.rateHz === null ? '–' : row.rateHz.toFixed(0);
-    c.latency.textContent = `${fmtMs(row.e2eS)} / ${fmtMs(row.pipelineS)}`;
-    c.latency.title = 'end to end (sensor sample to this page) / server pipeline (sensor sample to send), ms';
+    c.e2e.textContent = fmtMs(row.e2eS);
+    c.pipeline.textContent = fmtMs(row.pipelineS);
     c.posture.textContent = row.posture ?? '–';
-    c.stale.textContent = row.stale.length ? row.stale.join(', ').replaceAll('_', ' ') : '–';
-    c.stale.classList.toggle('warn', row.stale.length > 0);
+    for (const [name, badge] of c.sensors) {
+      const stale = row.stale.includes(name);
+      badge.classList.toggle('warn', stale);
+      badge.title = `${name.replace('_', ' ')} sensor: ${stale ? 'stale (not valid, or its newest sample 100 ms or more old)' : 'ok'}`;
+    }
   }
 
   setTotals(text) {

@@ -6,12 +6,16 @@ import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { CSS2DRenderer } from 'three/addons/renderers/CSS2DRenderer.js';
 
 const BACKGROUND = 0x20262e;
+const UP = new THREE.Vector3(0, 1, 0);
+const LABEL_ROOM_M = 0.35; // above the highest joint: the name labels
+const MARGIN_M = 0.15; // around the joints: the body's surface and some air
+const FOLLOW_TIME_S = 1.0; // the camera's easing time constant while it follows the avatars
 
 export class Stage {
   /** Throws when WebGL is not available (the caller shows a message; the panel still works). */
-  constructor(container) {
+  constructor(container, { antialias = true } = {}) {
     this.container = container;
-    this.renderer = new THREE.WebGLRenderer({ antialias: true });
+    this.renderer = new THREE.WebGLRenderer({ antialias });
     this.renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
     container.append(this.renderer.domElement);
     this.labels = new CSS2DRenderer();
@@ -38,9 +42,24 @@ export class Stage {
     this.avatars = new THREE.Group();
     this.scene.add(this.avatars);
     this.frames = 0;
+    this.renderTimes = [];
+    this.panelPx = [0, 0];
+    this.subject = null; // () => the avatars' joint positions, for following
+    this.following = true; // until the user moves the camera
+    this.controls.addEventListener('start', () => { this.following = false; });
     new ResizeObserver(() => this.resize()).observe(container);
     this.resize();
     this.renderer.setAnimationLoop(() => this.render());
+  }
+
+  /**
+   * Keep a rectangle of the view (the panel's: its right and bottom edges, px, from the top
+   * left corner) out of the picture's centre: the view is shifted so that the orbit target
+   * sits in the middle of the larger free part, right of the panel or below it.
+   */
+  setInset(panelRightPx, panelBottomPx) {
+    this.panelPx = [panelRightPx, panelBottomPx];
+    this.resize();
   }
 
   resize() {
@@ -48,39 +67,92 @@ export class Stage {
     const h = Math.max(1, this.container.clientHeight);
     this.renderer.setSize(w, h);
     this.labels.setSize(w, h);
-    this.camera.aspect = w / h;
+    const [pr, pb] = this.panelPx;
+    const right = pr < 0.7 * w ? (w - pr) * h : 0;
+    const below = pb < 0.7 * h ? w * (h - pb) : 0;
+    const left = right > below ? pr : 0;
+    const top = below >= right ? pb : 0;
+    const fullW = w + left;
+    const fullH = h + top;
+    this.camera.aspect = fullW / fullH;
+    this.camera.setViewOffset(fullW, fullH, 0, 0, w, h);
     this.camera.updateProjectionMatrix();
+    // tan(half the free part's field of view) = tan(fov / 2) * these
+    this.freeScale = { x: (w - left) / fullH, y: (h - top) / fullH };
   }
 
   render() {
+    const t = performance.now();
+    if (this.following && this.subject) this.follow(this.subject(), Math.min((t - (this.lastRenderMs ?? t)) / 1000, 0.5));
+    this.lastRenderMs = t;
     this.controls.update();
     this.renderer.render(this.scene, this.camera);
     this.labels.render(this.scene, this.camera);
     this.frames += 1;
+    this.renderTimes.push(t);
+    while (this.renderTimes[0] < t - 1000) this.renderTimes.shift();
+  }
+
+  /** Renders in the last second. */
+  get fps() {
+    return this.renderTimes.length;
   }
 
   /**
-   * Aim the camera at a set of world points (flat [x, y, z, ...] arrays, metres): from the
-   * figures' front (+Z), a little to the side and above, at a distance that shows them all.
+   * The orbit target and camera distance that show a set of world points (flat [x, y, z, ...]
+   * arrays, metres) from a view direction (unit vector from the target to the camera), with
+   * a margin; null for no points.
    */
-  fit(pointArrays) {
+  framing(pointArrays, dir) {
     const box = new THREE.Box3();
     const v = new THREE.Vector3();
     for (const pts of pointArrays) for (let i = 0; i < pts.length; i += 3) box.expandByPoint(v.fromArray(pts, i));
-    if (box.isEmpty()) return;
-    box.min.y = Math.min(box.min.y, 0);
-    box.expandByScalar(0.25);
+    if (box.isEmpty()) return null;
     const centre = box.getCenter(new THREE.Vector3());
-    const size = box.getSize(new THREE.Vector3());
-    const vFov = THREE.MathUtils.degToRad(this.camera.fov);
-    const hFov = 2 * Math.atan(Math.tan(vFov / 2) * this.camera.aspect);
-    const dist = Math.max((size.y / 2) / Math.tan(vFov / 2), (Math.hypot(size.x, size.z) / 2) / Math.tan(hFov / 2)) + size.z / 2;
-    const dir = new THREE.Vector3(0.38, 0.30, 1).normalize();
-    this.controls.target.copy(centre);
-    this.camera.position.copy(centre).addScaledVector(dir, Math.max(dist, 2.5));
-    this.camera.near = 0.05;
-    this.camera.far = Math.max(200, dist * 4);
-    this.camera.updateProjectionMatrix();
+    centre.y = (Math.min(box.min.y, 0) + box.max.y + LABEL_ROOM_M) / 2;
+    // camera axes for this direction: right, up, and back (= dir, towards the camera)
+    const back = dir.clone().normalize();
+    const right = new THREE.Vector3().crossVectors(UP, back).normalize();
+    const up = new THREE.Vector3().crossVectors(back, right);
+    const tanFull = Math.tan(THREE.MathUtils.degToRad(this.camera.fov) / 2);
+    const tanV = tanFull * this.freeScale.y;
+    const tanH = tanFull * this.freeScale.x;
+    let dist = 0;
+    const need = (p) => {
+      v.copy(p).sub(centre);
+      const z = v.dot(back);
+      dist = Math.max(dist, (Math.abs(v.dot(right)) + MARGIN_M) / tanH + z, (Math.abs(v.dot(up)) + MARGIN_M) / tanV + z);
+    };
+    const p = new THREE.Vector3();
+    for (const pts of pointArrays) {
+      for (let i = 0; i < pts.length; i += 3) need(p.fromArray(pts, i));
+    }
+    need(p.set(centre.x, box.max.y + LABEL_ROOM_M, centre.z)); // the labels
+    need(p.set(centre.x, Math.min(box.min.y, 0), centre.z)); // the floor under the feet
+    return { centre, dist: Math.max(dist, 1.5) };
+  }
+
+  /** Aim the camera at the points from the figures' front (+Z), a little to the side and above. */
+  fit(pointArrays) {
+    const dir = new THREE.Vector3(0.38, 0.32, 1).normalize();
+    const f = this.framing(pointArrays, dir);
+    if (!f) return;
+    this.controls.target.copy(f.centre);
+    this.camera.position.copy(f.centre).addScaledVector(dir, f.dist);
     this.controls.update();
+  }
+
+  /**
+   * Ease the camera towards framing the points from where it looks now (the avatars walk
+   * about); dt seconds since the last call. Called while the user has not taken the camera.
+   */
+  follow(pointArrays, dt) {
+    const dir = this.camera.position.clone().sub(this.controls.target).normalize();
+    const f = this.framing(pointArrays, dir);
+    if (!f) return;
+    const k = 1 - Math.exp(-dt / FOLLOW_TIME_S);
+    const dist = THREE.MathUtils.lerp(this.camera.position.distanceTo(this.controls.target), f.dist, k);
+    this.controls.target.lerp(f.centre, k);
+    this.camera.position.copy(this.controls.target).addScaledVector(dir, dist);
   }
 }
