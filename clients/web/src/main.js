@@ -42,7 +42,7 @@ const keepClearOfPanel = () => {
 new ResizeObserver(keepClearOfPanel).observe(panelBox);
 
 /** Per avatar: the view, receipt times and latencies of the last second, and its replay state. */
-const avatars = new Map(); // id -> {view, color, recv: [t], e2e: [s], pipeline: [s], frames, lost: Set, replay, replayAt}
+const avatars = new Map(); // id -> {view, color, recv: [t], e2e: [s], pipeline: [s], frames, lost: Set, replay, replayAtS}
 let hello = null;
 let helloAtS = null;
 let fitted = false;
@@ -61,7 +61,7 @@ function addAvatar(info, index, old) {
   const view = new AvatarView(info, color);
   stage?.avatars.add(view.group);
   const entry = {
-    view, color, recv: [], e2e: [], pipeline: [], frames: 0, firstRecvS: null, lost: new Set(), replay: null, replayAt: null,
+    view, color, recv: [], e2e: [], pipeline: [], frames: 0, firstRecvS: null, lost: new Set(), replay: null, replayAtS: null,
   };
   avatars.set(info.id, entry);
   loadMesh(view);
@@ -85,14 +85,24 @@ function removeAvatar(id) {
   avatars.delete(id);
 }
 
-function setReplay(entry, state, tLocalS) {
+/** An avatar's replay state (SPEC 5) as of server time tServerS (the hello's or the event's t_s). */
+function setReplay(entry, state, tServerS) {
   entry.replay = state ?? null;
-  entry.replayAt = tLocalS;
+  entry.replayAtS = tServerS;
 }
 
 function refreshAvatarList() {
   panel.setAvatars([...avatars.entries()].map(([id, a]) => ({ id, name: a.view.info.name, color: a.color })));
-  panel.setReplayAvatars([...avatars.entries()].filter(([, a]) => a.replay).map(([id, a]) => ({ id, name: a.view.info.name })));
+  refreshReplayList(true);
+}
+
+let replayList = '';
+/** The replay control's avatars: those served from a replay (rebuilt only when that set changes). */
+function refreshReplayList(force = false) {
+  const list = [...avatars.entries()].filter(([, a]) => a.replay).map(([id, a]) => ({ id, name: a.view.info.name }));
+  const key = JSON.stringify(list);
+  if (force || key !== replayList) panel.setReplayAvatars(list);
+  replayList = key;
 }
 
 function onHello(msg, tRecvS) {
@@ -111,7 +121,7 @@ function onHello(msg, tRecvS) {
     entry.view.info = info;
     entry.lost.clear();
     entry.firstRecvS = null;
-    setReplay(entry, info.replay, tRecvS);
+    setReplay(entry, info.replay, msg.t_s);
     if (!entry.view.nodes) loadMesh(entry.view);
   });
   refreshAvatarList();
@@ -156,13 +166,12 @@ function frameAll() {
   stage.following = true;
 }
 
-function onEvent(ev, tRecvS) {
-  const info = conn.decoder.avatars.get(ev.avatar);
+function onEvent(ev) {
   switch (ev.event) {
     case EventKind.AVATAR_JOINED:
       removeAvatar(ev.avatar);
       addAvatar(ev.info, avatars.size);
-      setReplay(avatars.get(ev.avatar), ev.info.replay, tRecvS);
+      setReplay(avatars.get(ev.avatar), ev.info.replay, ev.t_s);
       break;
     case EventKind.AVATAR_LEFT:
       removeAvatar(ev.avatar);
@@ -171,7 +180,7 @@ function onEvent(ev, tRecvS) {
       const old = avatars.get(ev.avatar);
       removeAvatar(ev.avatar);
       const entry = addAvatar(ev.info, avatars.size, old);
-      setReplay(entry, info?.replay, tRecvS);
+      if (old?.replay) setReplay(entry, old.replay, old.replayAtS);
       break;
     }
     case EventKind.SOURCE_LOST:
@@ -181,16 +190,13 @@ function onEvent(ev, tRecvS) {
       avatars.get(ev.avatar)?.lost.delete(SENSOR_NAMES[ev.sensor]);
       break;
     case EventKind.REPLAY_STATE:
-      if (avatars.has(ev.avatar)) setReplay(avatars.get(ev.avatar), ev.replay, tRecvS);
+      if (avatars.has(ev.avatar)) setReplay(avatars.get(ev.avatar), ev.replay, ev.t_s);
       break;
     default:
       return;
   }
-  if (ev.event !== EventKind.SOURCE_LOST && ev.event !== EventKind.SOURCE_BACK && ev.event !== EventKind.REPLAY_STATE) {
-    refreshAvatarList();
-  } else if (ev.event === EventKind.REPLAY_STATE) {
-    panel.setReplayAvatars([...avatars.entries()].filter(([, a]) => a.replay).map(([id, a]) => ({ id, name: a.view.info.name })));
-  }
+  if ([EventKind.AVATAR_JOINED, EventKind.AVATAR_LEFT, EventKind.SKELETON_CHANGED].includes(ev.event)) refreshAvatarList();
+  else if (ev.event === EventKind.REPLAY_STATE) refreshReplayList();
 }
 
 function onError(err) {
@@ -210,11 +216,16 @@ function sendReplay(ids, action, { positionS, rate } = {}) {
   }
 }
 
-/** A replay state moved on to now: between events the position runs at its rate, within [0, duration]. */
+/**
+ * A replay state moved on to now (SPEC 5): position_s + (t - t0) * rate while playing, t the
+ * server's time now (from the clock offset). It stops at duration_s: when a looping replay
+ * starts over the server says so with a replay_state event.
+ */
 function replayNow(a, tLocalS = nowS()) {
   const r = a.replay;
   if (!r) return null;
-  const p = r.paused ? r.position_s : r.position_s + (tLocalS - a.replayAt) * r.rate;
+  const tServer = conn.clockOffsetS === null ? a.replayAtS : tLocalS - conn.clockOffsetS;
+  const p = r.paused ? r.position_s : r.position_s + Math.max(0, tServer - a.replayAtS) * r.rate;
   return { ...r, position_s: Math.min(Math.max(p, 0), r.duration_s) };
 }
 

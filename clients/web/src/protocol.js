@@ -51,6 +51,7 @@ export const SENSOR_NAMES = Object.freeze(['head', 'pelvis', 'left_hand', 'right
 export const REPLAY_KEYS = Object.freeze(['position_s', 'duration_s', 'rate', 'paused']);
 export const REPLAY_ACTIONS = Object.freeze(['play', 'pause', 'seek', 'rate']);
 export const MAX_REPLAY_RATE = 16;
+const REPLAY_FIELD = { seek: 'position_s', rate: 'rate' }; // the one field an action needs; play and pause take none
 
 export const MAX_CLIENT_MESSAGE = 65536;
 export const MAX_TOKEN_BYTES = 256;
@@ -304,7 +305,7 @@ function parseInfo(v, where) {
     return o.map((x) => checkNum(x, `${where}.offsets_m[]`, bad));
   });
   const info = { id, name, joints, parents: par, offsets_m: offs };
-  if (m.replay !== undefined) info.replay = parseReplayState(m.replay, `${where}.replay`);
+  if (m.replay !== undefined && m.replay !== null) info.replay = parseReplayState(m.replay, `${where}.replay`);
   return info;
 }
 
@@ -575,13 +576,15 @@ export function parseClientMessage(data, maxSize = MAX_CLIENT_MESSAGE) {
       if (body[k] !== undefined && body[k] !== null) msg[k] = checkBool(body[k], k, badField);
     }
   } else if (typ === MsgType.REPLAY) {
-    msg.action = body.action;
-    if (!REPLAY_ACTIONS.includes(body.action)) fail(badField, `action must be one of ${REPLAY_ACTIONS.join(', ')}`);
-    if (body.action === 'seek') msg.position_s = checkNum(body.position_s, 'position_s', badField);
-    if (body.action === 'rate') {
-      msg.rate = checkNum(body.rate, 'rate', badField);
-      if (!(msg.rate > 0 && msg.rate <= MAX_REPLAY_RATE)) fail(badField, `rate must be in (0, ${MAX_REPLAY_RATE}]`);
+    msg.action = checkStr(body.action, 'action', 16, badField);
+    if (!REPLAY_ACTIONS.includes(msg.action)) fail(badField, `replay action must be one of ${REPLAY_ACTIONS.join(', ')}, not ${msg.action}`);
+    const need = REPLAY_FIELD[msg.action];
+    for (const name of ['position_s', 'rate']) {
+      if (name === need && (body[name] === undefined || body[name] === null)) fail(badField, `replay ${msg.action} needs ${name}`);
+      if (name !== need && Object.hasOwn(body, name)) fail(badField, `replay ${msg.action} takes no ${name}`);
     }
+    if (need !== undefined) msg[need] = checkNum(body[need], need, badField);
+    if (need === 'rate' && !(msg.rate > 0 && msg.rate <= MAX_REPLAY_RATE)) fail(badField, `rate must be in (0, ${MAX_REPLAY_RATE}], not ${msg.rate}`);
   }
   return msg;
 }
