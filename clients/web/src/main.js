@@ -9,7 +9,7 @@ import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
 import { AvatarView, sameSkeleton } from './avatar_view.js';
 import { Connection, nowS, websocketUrl } from './connection.js';
 import { Panel } from './panel.js';
-import { ErrorCode, EventKind, MsgType, SENSOR_NAMES, replay } from './protocol.js';
+import { ErrorCode, EventKind, SENSOR_NAMES, replay } from './protocol.js';
 import { Stage } from './stage.js';
 
 const COLORS = ['#4fc3f7', '#ffb74d', '#81c784', '#f06292', '#ba68c8', '#fff176', '#4db6ac', '#e57373'];
@@ -35,11 +35,14 @@ try {
 }
 const loader = new GLTFLoader();
 const panelBox = document.getElementById('panel');
-const keepClearOfPanel = () => {
+const replayBox = document.getElementById('replay');
+const keepClear = () => {
   const r = panelBox.getBoundingClientRect();
-  stage?.setInset(r.right, r.bottom);
+  const bar = replayBox.hidden ? 0 : window.innerHeight - replayBox.getBoundingClientRect().top;
+  stage?.setInsets(r.right, r.bottom, bar);
 };
-new ResizeObserver(keepClearOfPanel).observe(panelBox);
+new ResizeObserver(keepClear).observe(panelBox);
+new ResizeObserver(keepClear).observe(replayBox);
 
 /** Per avatar: the view, receipt times and latencies of the last second, and its replay state. */
 const avatars = new Map(); // id -> {view, color, recv: [t], e2e: [s], pipeline: [s], frames, lost: Set, replay, replayAtS}
@@ -201,7 +204,7 @@ function onEvent(ev) {
 
 function onError(err) {
   let text = `server error ${err.code} (${err.code_name})${err.fatal ? ', fatal' : ''}: ${err.message}`;
-  if (err.code === ErrorCode.UNAUTHORIZED && err.request === MsgType.REPLAY) {
+  if (err.code === ErrorCode.UNAUTHORIZED) { // the page's only control messages are the replay control's
     text += token ? ' - the token in the page address is not the daemon\'s' : ' - open the page with ?token=<the daemon\'s control token>';
   }
   panel.showError(text);

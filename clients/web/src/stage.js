@@ -43,7 +43,7 @@ export class Stage {
     this.scene.add(this.avatars);
     this.frames = 0;
     this.renderTimes = [];
-    this.panelPx = [0, 0];
+    this.insets = [0, 0, 0];
     this.subject = null; // () => the avatars' joint positions, for following
     this.following = true; // until the user moves the camera
     this.controls.addEventListener('start', () => { this.following = false; });
@@ -53,12 +53,12 @@ export class Stage {
   }
 
   /**
-   * Keep a rectangle of the view (the panel's: its right and bottom edges, px, from the top
-   * left corner) out of the picture's centre: the view is shifted so that the orbit target
-   * sits in the middle of the larger free part, right of the panel or below it.
+   * Keep the panel (its right and bottom edges, px from the top left corner) and a bar along
+   * the bottom (its height, px) out of the picture: the view is shifted so that the orbit
+   * target sits in the middle of the larger free part, right of the panel or below it.
    */
-  setInset(panelRightPx, panelBottomPx) {
-    this.panelPx = [panelRightPx, panelBottomPx];
+  setInsets(panelRightPx, panelBottomPx, bottomBarPx = 0) {
+    this.insets = [panelRightPx, panelBottomPx, bottomBarPx];
     this.resize();
   }
 
@@ -67,18 +67,23 @@ export class Stage {
     const h = Math.max(1, this.container.clientHeight);
     this.renderer.setSize(w, h);
     this.labels.setSize(w, h);
-    const [pr, pb] = this.panelPx;
-    const right = pr < 0.7 * w ? (w - pr) * h : 0;
-    const below = pb < 0.7 * h ? w * (h - pb) : 0;
-    const left = right > below ? pr : 0;
-    const top = below >= right ? pb : 0;
-    const fullW = w + left;
-    const fullH = h + top;
+    const [pr, pb, bar] = this.insets;
+    const bottom = Math.min(Math.max(h - bar, h / 2), h);
+    const candidates = []; // free rectangles [x0, y0, x1, y1]: right of the panel, below it
+    if (pr < 0.7 * w) candidates.push([pr, 0, w, bottom]);
+    if (pb < 0.7 * bottom) candidates.push([0, pb, w, bottom]);
+    const area = ([x0, y0, x1, y1]) => (x1 - x0) * (y1 - y0);
+    const [x0, y0, x1, y1] = candidates.length ? candidates.reduce((p, q) => (area(q) > area(p) ? q : p)) : [0, 0, w, bottom];
+    // a virtual image (fullW x fullH) whose centre is the free part's centre (cx, cy); we see w x h of it
+    const cx = (x0 + x1) / 2;
+    const cy = (y0 + y1) / 2;
+    const fullW = 2 * Math.max(cx, w - cx);
+    const fullH = 2 * Math.max(cy, h - cy);
     this.camera.aspect = fullW / fullH;
-    this.camera.setViewOffset(fullW, fullH, 0, 0, w, h);
+    this.camera.setViewOffset(fullW, fullH, fullW / 2 - cx, fullH / 2 - cy, w, h);
     this.camera.updateProjectionMatrix();
     // tan(half the free part's field of view) = tan(fov / 2) * these
-    this.freeScale = { x: (w - left) / fullH, y: (h - top) / fullH };
+    this.freeScale = { x: (x1 - x0) / fullH, y: (y1 - y0) / fullH };
   }
 
   render() {
