@@ -101,7 +101,7 @@ def browser(tmp_path_factory):
     with playwright_api.sync_playwright() as p:
         ctx = p.chromium.launch_persistent_context(
             str(tmp_path_factory.mktemp("chromium-profile")), executable_path=str(CHROMIUM), args=CHROMIUM_ARGS,
-            headless=True, viewport={"width": 1280, "height": 720})
+            headless=True, viewport={"width": 1024, "height": 576})
         try:
             yield ctx
         finally:
@@ -129,7 +129,7 @@ def save_screenshot(pg, tmp_path: Path, name: str) -> Path:
 
 
 def open_viewer(pg, port: int) -> list[dict]:
-    pg.goto(f"http://127.0.0.1:{port}/?token={TOKEN}")
+    pg.goto(f"http://127.0.0.1:{port}/?token={TOKEN}&aa=0")  # no antialiasing: software rendering here
     pg.wait_for_function("() => window.avatarViewer && avatarViewer.connected && avatarViewer.avatars().length > 0 "
                          "&& avatarViewer.avatars().every(a => a.frames > 5)", timeout=PAGE_TIMEOUT_MS)
     return pg.evaluate("() => avatarViewer.avatars()")
