@@ -124,6 +124,25 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export_mesh(args: argparse.Namespace) -> int:
+    from .mesh.gltf import body_glb
+    from .skeleton import BodyDimensions, build_skeleton
+
+    body = {}
+    if args.body_json:
+        body = json.loads(Path(args.body_json).read_text(encoding="utf-8"))
+        if not isinstance(body, dict):
+            raise UsageError(f"{args.body_json}: expected a JSON object of body dimensions in metres")
+    if args.height is not None:
+        body["height"] = args.height
+    skeleton = build_skeleton(BodyDimensions.from_dict(body))
+    data = body_glb(skeleton)
+    Path(args.output).write_bytes(data)
+    print(f"wrote {args.output}: {len(data)} bytes, {skeleton.n_joints} joint nodes, "
+          f"height {skeleton.dims.height:.3f} m")
+    return 0
+
+
 # --- parser ---------------------------------------------------------------------------
 
 
@@ -165,6 +184,13 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true", help="print one JSON object (docs/evaluation.md)")
     e.add_argument("--plot", metavar="DIR", help="write per-joint-group error over time as PNG into DIR")
     e.set_defaults(func=cmd_evaluate)
+
+    m = sub.add_parser("export-mesh", help="write the avatar's body as a posable glTF binary (.glb)")
+    m.add_argument("output", metavar="OUT.glb")
+    m.add_argument("--height", type=float, default=None, help="body height in metres (default 1.75)")
+    m.add_argument("--body-json", metavar="FILE",
+                   help="a JSON object of body dimensions in metres (docs/conventions.md section 6)")
+    m.set_defaults(func=cmd_export_mesh)
 
     add_daemon_commands(sub)  # serve, record
     add_device_commands(sub)  # devices, emulate
