@@ -1,4 +1,5 @@
-"""Plain HTTP routes on the websocket port: ``GET /healthz`` and ``GET /metrics``.
+"""Plain HTTP routes on the websocket port: ``GET /healthz``, ``GET /metrics`` and
+``GET /avatars/<id>/body.glb`` (the avatar's posable body mesh, protocol/SPEC.md section 13).
 
 websockets calls ``process_request`` before the opening handshake; returning a
 response answers the request as plain HTTP, returning None goes on to the handshake.
@@ -8,7 +9,8 @@ Any other path that is not a websocket upgrade gets websockets' own 426 reply.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+import logging
+from collections.abc import Awaitable, Callable
 from http import HTTPStatus
 
 from websockets.asyncio.server import ServerConnection
@@ -20,18 +22,50 @@ from .metrics import Metrics
 PROMETHEUS_CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 
 
-def _response(status: HTTPStatus, body: bytes, content_type: str) -> Response:
+log = logging.getLogger("avatar_server.daemon.http")
+
+GLB_CONTENT_TYPE = "model/gltf-binary"
+BodyMesh = Callable[[int], Awaitable[tuple[str, bytes] | None]]
+"""avatar id -> (cache key, glb bytes), or None for an avatar the server does not have."""
+
+
+def _response(status: HTTPStatus, body: bytes, content_type: str, cache: str = "no-store",
+              extra: tuple[tuple[str, str], ...] = ()) -> Response:
     headers = Headers([("Content-Type", content_type), ("Content-Length", str(len(body))),
-                       ("Cache-Control", "no-store"), ("Connection", "close")])
+                       ("Cache-Control", cache), *extra, ("Connection", "close")])
     return Response(status.value, status.phrase, headers, body)
 
 
-def make_process_request(metrics: Metrics, health: Callable[[], dict]) -> Callable:
-    """The ``process_request`` hook: health is a callable giving the /healthz JSON
-    (with "ok": bool; a False answers 503)."""
+def _json_error(status: HTTPStatus, message: str) -> Response:
+    return _response(status, (json.dumps({"error": message}) + "\n").encode(), "application/json")
 
-    def process_request(connection: ServerConnection, request: Request) -> Response | None:
+
+async def _body_glb(path: str, request: Request, body_mesh: BodyMesh) -> Response:
+    """``/avatars/<id>/body.glb``: 200 with the mesh (ETag = the skeleton's key; 304 on
+    a matching If-None-Match), 404 with a JSON error for an id the server does not serve."""
+    text = path[len("/avatars/"):-len("/body.glb")]
+    try:
+        got = await body_mesh(int(text)) if text.isascii() and text.isdigit() else None
+    except Exception as e:  # a mesh that cannot be built must not take the daemon down
+        log.exception("body mesh failed", extra={"path": path})
+        return _json_error(HTTPStatus.INTERNAL_SERVER_ERROR, f"cannot build the body mesh: {e}")
+    if got is None:
+        return _json_error(HTTPStatus.NOT_FOUND, f"no avatar {text!r} on this server (ids are in the hello)")
+    key, data = got
+    etag = f'"{key}"'
+    if request.headers.get("If-None-Match") == etag:
+        return _response(HTTPStatus.NOT_MODIFIED, b"", GLB_CONTENT_TYPE, "no-cache", (("ETag", etag),))
+    return _response(HTTPStatus.OK, data, GLB_CONTENT_TYPE, "no-cache", (("ETag", etag),))
+
+
+def make_process_request(metrics: Metrics, health: Callable[[], dict], body_mesh: BodyMesh | None = None) -> Callable:
+    """The ``process_request`` hook: health is a callable giving the /healthz JSON
+    (with "ok": bool; a False answers 503); body_mesh serves the avatars' meshes."""
+
+    async def process_request(connection: ServerConnection, request: Request) -> Response | None:
         path = request.path.split("?", 1)[0]
+        if body_mesh is not None and path.startswith("/avatars/") and path.endswith("/body.glb"):
+            return await _body_glb(path, request, body_mesh)
         if path == "/healthz":
             h = health()
             status = HTTPStatus.OK if h.get("ok") else HTTPStatus.SERVICE_UNAVAILABLE

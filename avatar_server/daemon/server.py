@@ -49,6 +49,7 @@ from ..wire import (
 )
 from ..wire.messages import FATAL_CODES, MAX_CLIENT_MESSAGE
 from . import codec
+from .bodymesh import BodyMeshes
 from .broadcast import Broadcaster, Client
 from .config import AvatarConfig, Config, ConfigError, SourceConfig, load_config
 from .devices import DeviceSource
@@ -90,6 +91,7 @@ class AvatarServer:
         self._loop_task: asyncio.Task | None = None
         self._connections: dict[int, ServerConnection] = {}
         self._data_cache: dict[tuple, SourceData] = {}
+        self.body_meshes = BodyMeshes()
         self._stop = asyncio.Event()
         self._stopped = False
         self._stopping = False
@@ -112,7 +114,7 @@ class AvatarServer:
         lim = cfg.limits
         self.ws = await serve(
             self._handle, cfg.server.host, cfg.server.port,
-            process_request=make_process_request(self.metrics, self.health),
+            process_request=make_process_request(self.metrics, self.health, self.body_mesh),
             compression=None,  # quantized pose bytes barely compress; deflate costs CPU and ~50 KiB per client
             max_size=lim.max_message_bytes * HARD_MESSAGE_CAP_FACTOR,
             max_queue=16,
@@ -204,6 +206,11 @@ class AvatarServer:
                 "ticks": self.metrics.ticks,
                 **({"devices": {self.scene.avatars[aid].name: src.states for aid, src in self.device_sources.items()
                                 if aid in self.scene.avatars}} if self.device_sources else {})}
+
+    async def body_mesh(self, avatar_id: int) -> tuple[str, bytes] | None:
+        """The avatar's body mesh for its current skeleton (GET /avatars/<id>/body.glb)."""
+        a = self.scene.avatars.get(avatar_id)
+        return None if a is None else await self.body_meshes.get(a.skeleton)
 
     # --- avatars and sources --------------------------------------------------------------
 
