@@ -25,6 +25,7 @@ from .evaluation.metrics import (
     point_errors_m,
     rotation_error_deg,
 )
+from .evaluation.penetration import NEEDED, PenetrationCounts, count_penetrations, foot_points_from_pose
 from .mocap.actor import EVAL_POINTS, OUR_JOINT, VirtualActor
 from .sensors import Role
 from .skeleton import Skeleton, build_skeleton
@@ -176,3 +177,15 @@ def evaluate_actor(
     if solved.pose is not None:
         report.extra["knee_down_fraction"] = float(np.mean(solved.pose.posture > 0))
     return report, series
+
+
+def penetrations(actor: VirtualActor, solved: Solved | None = None) -> PenetrationCounts:
+    """Frames with an arm inside the torso or a foot below the floor (evaluation/penetration.py)
+    of a solve, or with ``solved`` None of the clip's own truth, on the actor's body; a
+    solve's feet come from its pose, the truth's from its ankle and toe points."""
+    skel = build_skeleton(actor.body)
+    pts, seg = (actor.truth.points, actor.truth.segment_rot) if solved is None else (solved.points, solved.segment_rot)
+    named = {n: pts[:, EVAL_POINTS.index(n)] for n in NEEDED}
+    hands = {"l": seg[:, Role.LEFT_HAND], "r": seg[:, Role.RIGHT_HAND]}
+    feet = None if solved is None or solved.pose is None else foot_points_from_pose(skel, *solved.pose.world(skel))
+    return count_penetrations(skel, named, hands, actor.floor_y_m, feet)

@@ -74,7 +74,8 @@ def _discover(pattern: str) -> list[str]:
 
 PURE_PATTERNS = [
     "transforms", "skeleton", "joints", "calibration", "sensors", "solvers.*", "recording.*",
-    "mocap.*", "evaluation.metrics", "evaluate", "bvh_writer", "wire.*", "devices.*",
+    "mocap.*", "evaluation.metrics", "evaluation.penetration", "evaluate", "bvh_writer", "wire.*", "devices.*",
+    "mesh.shapes", "mesh.torso", "mesh.body",
 ]
 IMPURE = {"avatar_server.devices.transport", "avatar_server.devices.hid_transport", "avatar_server.devices.cli"}
 """The thin I/O layers that live beside the pure device parsers (threads, ports, a clock)."""
@@ -115,7 +116,7 @@ def _direct(module: str) -> tuple[tuple[str, str, int], ...]:
     return tuple(imports_of(path.read_text(encoding="utf-8"), module, path.name == "__init__.py"))
 
 
-def violations(module: str) -> dict[tuple[str, str], str]:
+def violations(module: str, forbidden: dict[str, str] = FORBIDDEN) -> dict[tuple[str, str], str]:
     """{(module that imports it, forbidden name): "chain of imports"} reachable from ``module``."""
     found: dict[tuple[str, str], str] = {}
     seen = {module}
@@ -123,8 +124,8 @@ def violations(module: str) -> dict[tuple[str, str], str]:
     while stack:
         current, chain = stack.pop()
         for target, top, line in _direct(current):
-            if top in FORBIDDEN and (current, top) not in ALLOWED:
-                found.setdefault((current, top), f"{chain} imports {target} (line {line}): {FORBIDDEN[top]}")
+            if top in forbidden and (current, top) not in ALLOWED:
+                found.setdefault((current, top), f"{chain} imports {target} (line {line}): {forbidden[top]}")
             elif top == PACKAGE:
                 # "from avatar_server.x import y" also imports avatar_server and avatar_server.x
                 parts = target.split(".")
@@ -146,6 +147,25 @@ def test_the_pure_module_list_is_not_empty_and_exists():
 def test_pure_module_reaches_no_event_loop_thread_socket_device_or_clock(module):
     bad = {k: v for k, v in violations(module).items() if k not in PENDING}
     assert not bad, "a pure module reaches I/O:\n" + "\n".join(sorted(bad.values()))
+
+
+MESH_LIBRARIES = {"trimesh": "the mesh library (only the CLI and the daemon's HTTP route build meshes)"}
+NO_MESH_LIBRARY = [m for pat in ("solvers.*", "wire.*", "skeleton", "transforms", "evaluation.*", "mesh.shapes",
+                                 "mesh.torso", "mesh.body", "daemon.loop", "daemon.scene", "daemon.broadcast",
+                                 "daemon.codec", "daemon.replay", "daemon.sources")
+                   for m in _discover(pat)]
+"""The solve path and the wire: trimesh is heavy to import and has no business there."""
+
+
+@pytest.mark.parametrize("module", NO_MESH_LIBRARY)
+def test_the_solve_path_and_the_wire_never_import_trimesh(module):
+    bad = violations(module, MESH_LIBRARIES)
+    assert not bad, "trimesh reached from the hot path:\n" + "\n".join(sorted(bad.values()))
+
+
+def test_the_mesh_check_sees_the_glTF_writer():
+    assert violations("avatar_server.mesh.gltf", MESH_LIBRARIES)
+    assert violations("avatar_server.daemon.bodymesh", MESH_LIBRARIES)  # its lazy import counts
 
 
 def test_pending_violations_are_still_there():

@@ -19,6 +19,7 @@ import trimesh
 
 from ..skeleton import Skeleton
 from .body import body_parts
+from .shapes import vertex_normals
 
 GLB_CONTENT_TYPE = "model/gltf-binary"
 SKIN_RGBA = (0.80, 0.64, 0.52, 1.0)
@@ -46,7 +47,7 @@ def body_scene(skeleton: Skeleton) -> trimesh.Scene:
             scene.graph.update(frame_from=parent, frame_to=name, matrix=transform)
             continue
         mat = left if name.startswith("l_") and _is_extremity(name) else skin
-        mesh = trimesh.Trimesh(part.vertices, part.faces, process=False,
+        mesh = trimesh.Trimesh(part.vertices, part.faces, vertex_normals=vertex_normals(part), process=False,
                                visual=trimesh.visual.TextureVisuals(material=mat))
         scene.add_geometry(mesh, geom_name=name, node_name=name, parent_node_name=parent, transform=transform)
     return scene

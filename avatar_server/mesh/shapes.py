@@ -27,6 +27,16 @@ class Part:
         return Part(self.vertices + np.asarray(offset, dtype=float), self.faces)
 
 
+def vertex_normals(part: Part) -> np.ndarray:
+    """(V, 3) unit vertex normals: the area-weighted mean of the faces' normals around each vertex."""
+    v = part.vertices[part.faces]
+    face_n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])  # length = twice the area
+    out = np.zeros_like(part.vertices)
+    for k in range(3):
+        np.add.at(out, part.faces[:, k], face_n)
+    return normalize(out)
+
+
 def concatenate(parts: list[Part]) -> Part:
     """The parts as one vertex and face list (their surfaces stay separate)."""
     verts, faces, n = [], [], 0
