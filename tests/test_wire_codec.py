@@ -28,6 +28,7 @@ from avatar_server.wire import (
     EventKind,
     FrameMessage,
     Hello,
+    Replay,
     SetRate,
     StreamEncoder,
     Subscribe,
@@ -70,6 +71,9 @@ client_messages = st.one_of(
     st.builds(SetRate, st.none() | st.floats(0.01, 1000)),
     st.builds(Context, tokens, ids, st.none() | st.booleans(), st.none() | st.booleans()),
     st.builds(Calibrate, tokens, ids),
+    st.builds(Replay, tokens, ids, st.sampled_from(["play", "pause"])),
+    st.builds(lambda t, a, p: Replay(t, a, "seek", position_s=p), tokens, ids, st.floats(0, 1e5)),
+    st.builds(lambda t, a, r: Replay(t, a, "rate", rate=r), tokens, ids, st.floats(0.001, 16.0)),
 )
 
 
@@ -79,6 +83,29 @@ def test_client_messages_round_trip(msg):
     assert parse_client_message(data) == msg
     assert to_twin(parse_client_message(data)) == to_twin(msg)
     assert from_twin(to_twin(msg)) == data
+
+
+@pytest.mark.parametrize("body, why", [
+    ({"action": "rewind"}, "action must be one of"),
+    ({"action": 3}, "action must be a string"),
+    ({"action": "seek"}, "needs position_s"),
+    ({"action": "seek", "position_s": "10"}, "position_s must be a finite number"),
+    ({"action": "seek", "position_s": float("nan")}, "position_s must be a finite number"),
+    ({"action": "rate"}, "needs rate"),
+    ({"action": "rate", "rate": 0.0}, "rate must be in (0, 16]"),
+    ({"action": "rate", "rate": 16.5}, "rate must be in (0, 16]"),
+    ({"action": "pause", "rate": 2.0}, "takes no rate"),
+    ({"action": "rate", "rate": 2.0, "position_s": 1.0}, "takes no position_s"),
+    ({"action": "play", "speed": 2.0}, "unknown field"),
+])
+def test_replay_messages_with_bad_fields_are_refused(body, why):
+    data = msgpack.packb([20, {"token": "right", "avatar": 1, **body}])
+    with pytest.raises(ProtocolError) as e:
+        parse_client_message(data, token="right")
+    assert e.value.code == ErrorCode.BAD_FIELD and why in str(e.value)
+    with pytest.raises(ProtocolError) as e:  # the token is checked before the values (after the keys)
+        parse_client_message(data, token="other")
+    assert e.value.code == (ErrorCode.BAD_FIELD if "unknown field" in why else ErrorCode.UNAUTHORIZED)
 
 
 def test_the_token_is_checked_in_constant_time_when_configured():
@@ -93,9 +120,10 @@ def test_the_token_is_checked_in_constant_time_when_configured():
 
 @given(st.sampled_from(list(EventKind)), ids, finite, st.integers(0, 3), st.integers(1, 6))
 def test_events_round_trip(kind, avatar, t, sensor, n):
-    from avatar_server.wire.messages import EVENTS_WITH_INFO, EVENTS_WITH_SENSOR
+    from avatar_server.wire.messages import EVENTS_WITH_INFO, EVENTS_WITH_REPLAY, EVENTS_WITH_SENSOR, ReplayState
     ev = Event(kind, avatar, t, _chain_info(n, avatar) if kind in EVENTS_WITH_INFO else None,
-               sensor if kind in EVENTS_WITH_SENSOR else None)
+               sensor if kind in EVENTS_WITH_SENSOR else None,
+               ReplayState(abs(t), abs(t) + 1.0, 0.5 * n, n % 2 == 0) if kind in EVENTS_WITH_REPLAY else None)
     got = ClientDecoder().decode(encode_event(ev))
     assert got == ev
 

@@ -17,7 +17,7 @@ Server side (the daemon)::
     encode_hello(Hello(server, t_s, (AvatarInfo.from_skeleton(id, name, skel), ...)))
     encode_event(Event(EventKind.SOURCE_LOST, avatar_id, t_s, sensor=2))
     encode_error(ErrorCode.BAD_FIELD, "why", request=msg_type)   # or error_for(exc, request)
-    parse_client_message(data, token=config_token) -> Subscribe | SetRate | Context | Calibrate
+    parse_client_message(data, token=config_token) -> Subscribe | SetRate | Context | Calibrate | Replay
 
 Client side::
 
@@ -57,6 +57,8 @@ from .messages import (
     FrameMessage,
     Hello,
     MsgType,
+    Replay,
+    ReplayState,
     SetRate,
     Subscribe,
 )
@@ -64,7 +66,7 @@ from .quantize import Quantization
 
 __all__ = [
     "PROTOCOL_VERSION", "AvatarFrame", "AvatarInfo", "AvatarState", "Calibrate", "ClientDecoder", "Context",
-    "Error", "ErrorCode", "Event", "EventKind", "FrameMessage", "Hello", "MsgType", "Quantization", "Section",
-    "SetRate", "StreamEncoder", "Subscribe", "assemble_frame_message", "encode_client_message", "encode_error",
-    "encode_event", "encode_hello", "error_for", "parse_client_message",
+    "Error", "ErrorCode", "Event", "EventKind", "FrameMessage", "Hello", "MsgType", "Quantization", "Replay",
+    "ReplayState", "Section", "SetRate", "StreamEncoder", "Subscribe", "assemble_frame_message",
+    "encode_client_message", "encode_error", "encode_event", "encode_hello", "error_for", "parse_client_message",
 ]

@@ -31,11 +31,14 @@ from ..transforms import quat_from_matrix
 from .messages import (
     AGE_UNKNOWN_MS,
     EVENTS_WITH_INFO,
+    EVENTS_WITH_REPLAY,
     EVENTS_WITH_SENSOR,
     FATAL_CODES,
     MAX_CLIENT_MESSAGE,
+    MAX_REPLAY_RATE,
     N_SENSORS,
     PROTOCOL_VERSION,
+    REPLAY_ACTIONS,
     AvatarFrame,
     AvatarInfo,
     AvatarState,
@@ -49,6 +52,8 @@ from .messages import (
     FrameMessage,
     Hello,
     MsgType,
+    Replay,
+    ReplayState,
     ServerMessage,
     SetRate,
     Subscribe,
@@ -472,9 +477,17 @@ def assemble_frame_message(seq: int, t_send_s: float, sections: list[bytes]) -> 
 # --- hello, events, errors -----------------------------------------------------------------------
 
 
+def _replay_map(r: ReplayState) -> dict:
+    return {"position_s": float(r.position_s), "duration_s": float(r.duration_s), "rate": float(r.rate),
+            "paused": bool(r.paused)}
+
+
 def _info_map(info: AvatarInfo) -> dict:
-    return {"id": info.avatar_id, "name": info.name, "joints": list(info.joints),
-            "parents": list(info.parents), "offsets_m": [list(map(float, o)) for o in info.offsets_m]}
+    m = {"id": info.avatar_id, "name": info.name, "joints": list(info.joints),
+         "parents": list(info.parents), "offsets_m": [list(map(float, o)) for o in info.offsets_m]}
+    if info.replay is not None:
+        m["replay"] = _replay_map(info.replay)
+    return m
 
 
 def encode_hello(hello: Hello) -> bytes:
@@ -497,6 +510,10 @@ def encode_event(event: Event) -> bytes:
         if event.sensor is None:
             raise ValueError(f"event {kind.name} needs sensor")
         body["sensor"] = int(event.sensor)
+    if kind in EVENTS_WITH_REPLAY:
+        if event.replay is None:
+            raise ValueError(f"event {kind.name} needs replay")
+        body["replay"] = _replay_map(event.replay)
     return _packb([int(MsgType.EVENT), body])
 
 
@@ -538,6 +555,13 @@ def encode_client_message(msg: ClientMessage) -> bytes:
         return _packb([int(MsgType.CONTEXT), body])
     if isinstance(msg, Calibrate):
         return _packb([int(MsgType.CALIBRATE), {"token": msg.token, "avatar": int(msg.avatar_id)}])
+    if isinstance(msg, Replay):
+        body = {"token": msg.token, "avatar": int(msg.avatar_id), "action": str(msg.action)}
+        if msg.position_s is not None:
+            body["position_s"] = float(msg.position_s)
+        if msg.rate is not None:
+            body["rate"] = float(msg.rate)
+        return _packb([int(MsgType.REPLAY), body])
     raise TypeError(f"not a client message: {msg!r}")
 
 
@@ -568,7 +592,28 @@ _CLIENT_FIELDS: dict[MsgType, tuple[set[str], set[str]]] = {
     MsgType.SET_RATE: ({"rate_hz"}, set()),
     MsgType.CONTEXT: ({"avatar"}, {"token", "casualty_nearby", "weapon_drawn"}),
     MsgType.CALIBRATE: ({"avatar"}, {"token"}),
+    MsgType.REPLAY: ({"avatar", "action"}, {"token", "position_s", "rate"}),
 }
+
+_REPLAY_FIELD = {"seek": "position_s", "rate": "rate"}
+"""The one extra field a replay action needs (play and pause take none)."""
+
+
+def _replay(tok: str, avatar: int, body: dict) -> Replay:
+    action = _str(body["action"], "action", 16)
+    if action not in REPLAY_ACTIONS:
+        raise ProtocolError(ErrorCode.BAD_FIELD, f"replay action must be one of {', '.join(REPLAY_ACTIONS)}, "
+                                                 f"not {action!r}")
+    need = _REPLAY_FIELD.get(action)
+    for name in ("position_s", "rate"):
+        if name == need and body.get(name) is None:
+            raise ProtocolError(ErrorCode.BAD_FIELD, f"replay {action} needs {name}")
+        if name != need and name in body:
+            raise ProtocolError(ErrorCode.BAD_FIELD, f"replay {action} takes no {name}")
+    value = None if need is None else _num(body[need], need)
+    if need == "rate" and not 0.0 < value <= MAX_REPLAY_RATE:
+        raise ProtocolError(ErrorCode.BAD_FIELD, f"rate must be in (0, {MAX_REPLAY_RATE:g}], not {value!r}")
+    return Replay(tok, avatar, action, value if need == "position_s" else None, value if need == "rate" else None)
 
 
 def parse_client_message(data: bytes, token: str | None = None,
@@ -608,6 +653,8 @@ def parse_client_message(data: bytes, token: str | None = None,
     if typ is MsgType.CONTEXT:
         return Context(tok, avatar, _opt_bool(body.get("casualty_nearby"), "casualty_nearby"),
                        _opt_bool(body.get("weapon_drawn"), "weapon_drawn"))
+    if typ is MsgType.REPLAY:
+        return _replay(tok, avatar, body)
     return Calibrate(tok, avatar)
 
 
@@ -645,7 +692,15 @@ def _parse_info(v: Any, where: str) -> AvatarInfo:
         if len(o) != 3:
             raise ProtocolError(bad, f"{where}: each offset is [x, y, z]")
         offs.append(tuple(_num(x, f"{where}.offsets_m[]", bad) for x in o))
-    return AvatarInfo(aid, name, joints, par, tuple(offs))
+    replay = _parse_replay(m["replay"], f"{where}.replay") if m.get("replay") is not None else None
+    return AvatarInfo(aid, name, joints, par, tuple(offs), replay)
+
+
+def _parse_replay(v: Any, where: str) -> ReplayState:
+    bad = ErrorCode.MALFORMED
+    m = _map(v, where, {"position_s", "duration_s", "rate", "paused"}, set(), strict=False, code=bad)
+    return ReplayState(_num(m["position_s"], f"{where}.position_s", bad), _num(m["duration_s"], f"{where}.duration_s",
+                       bad), _num(m["rate"], f"{where}.rate", bad), _bool(m["paused"], f"{where}.paused", bad))
 
 
 class ClientDecoder:
@@ -724,7 +779,12 @@ class ClientDecoder:
             if "sensor" not in m:
                 raise ProtocolError(bad, f"event {kind.name.lower()} needs sensor")
             sensor = _int(m["sensor"], "event.sensor", 0, N_SENSORS - 1, bad)
-        ev = Event(kind, aid, _num(m["t_s"], "event.t_s", bad), info, sensor)
+        replay = None
+        if kind in EVENTS_WITH_REPLAY:
+            if "replay" not in m:
+                raise ProtocolError(bad, f"event {kind.name.lower()} needs replay")
+            replay = _parse_replay(m["replay"], "event.replay")
+        ev = Event(kind, aid, _num(m["t_s"], "event.t_s", bad), info, sensor, replay)
         if info is not None:
             self.avatars[aid] = info
             self._tracks.pop(aid, None)

@@ -38,11 +38,12 @@ class MsgType(IntEnum):
     SET_RATE = 17
     CONTEXT = 18
     CALIBRATE = 19
+    REPLAY = 20
 
 
 SERVER_TYPES = frozenset({MsgType.HELLO, MsgType.FRAME, MsgType.EVENT, MsgType.ERROR})
-CLIENT_TYPES = frozenset({MsgType.SUBSCRIBE, MsgType.SET_RATE, MsgType.CONTEXT, MsgType.CALIBRATE})
-CONTROL_TYPES = frozenset({MsgType.CONTEXT, MsgType.CALIBRATE})
+CLIENT_TYPES = frozenset({MsgType.SUBSCRIBE, MsgType.SET_RATE, MsgType.CONTEXT, MsgType.CALIBRATE, MsgType.REPLAY})
+CONTROL_TYPES = frozenset({MsgType.CONTEXT, MsgType.CALIBRATE, MsgType.REPLAY})
 """Client messages that must carry the configured ``token``."""
 
 
@@ -73,16 +74,33 @@ class EventKind(IntEnum):
     CALIBRATION_CHANGED = 3
     SOURCE_LOST = 4  # with ``sensor``
     SOURCE_BACK = 5  # with ``sensor``
+    REPLAY_STATE = 6  # with ``replay``
 
 
 EVENTS_WITH_INFO = frozenset({EventKind.AVATAR_JOINED, EventKind.SKELETON_CHANGED})
 EVENTS_WITH_SENSOR = frozenset({EventKind.SOURCE_LOST, EventKind.SOURCE_BACK})
+EVENTS_WITH_REPLAY = frozenset({EventKind.REPLAY_STATE})
+
+REPLAY_ACTIONS = ("play", "pause", "seek", "rate")
+MAX_REPLAY_RATE = 16.0
 
 POSTURE_NAMES = ("standing", "knee_bending", "knee_on_ground")
 KNEEL_STYLE_NAMES = ("medical", "firing")
 
 
 # --- server -> client ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ReplayState:
+    """Where a replayed avatar's source is (SPEC 7, replay_state): position_s seconds from
+    the start of the replay in [0, duration_s], the playback speed factor, paused or not.
+    Between events a client extrapolates: position_s + (t - event t_s) * rate while playing."""
+
+    position_s: float
+    duration_s: float
+    rate: float
+    paused: bool
 
 
 @dataclass(frozen=True)
@@ -99,6 +117,7 @@ class AvatarInfo:
     joints: tuple[str, ...]
     parents: tuple[int, ...]
     offsets_m: tuple[tuple[float, float, float], ...]
+    replay: ReplayState | None = None  # in the hello, for an avatar served from a replay
 
     @property
     def n_joints(self) -> int:
@@ -213,13 +232,15 @@ class FrameMessage:
 
 @dataclass(frozen=True)
 class Event:
-    """Something happened to an avatar (SPEC 7). info for joined/skeleton_changed, sensor for source_*."""
+    """Something happened to an avatar (SPEC 7). info for joined/skeleton_changed, sensor for
+    source_*, replay for replay_state."""
 
     kind: EventKind
     avatar_id: int
     t_s: float
     info: AvatarInfo | None = None
     sensor: int | None = None
+    replay: ReplayState | None = None
 
 
 @dataclass(frozen=True)
@@ -269,5 +290,18 @@ class Calibrate:
     avatar_id: int
 
 
+@dataclass(frozen=True)
+class Replay:
+    """Control an avatar's replay (control message: needs the token). action: "play",
+    "pause", "seek" (with position_s, seconds from the start) or "rate" (with rate, a speed
+    factor in (0, 16])."""
+
+    token: str
+    avatar_id: int
+    action: str
+    position_s: float | None = None
+    rate: float | None = None
+
+
 ServerMessage = Hello | FrameMessage | Event | Error
-ClientMessage = Subscribe | SetRate | Context | Calibrate
+ClientMessage = Subscribe | SetRate | Context | Calibrate | Replay

@@ -37,20 +37,33 @@ from .messages import (
     EventKind,
     FrameMessage,
     Hello,
+    Replay,
+    ReplayState,
     SetRate,
     Subscribe,
 )
 from .quantize import Quantization
 
 
+def _replay(r: ReplayState) -> dict:
+    return {"position_s": r.position_s, "duration_s": r.duration_s, "rate": r.rate, "paused": r.paused}
+
+
+def _replay_from(d: dict | None) -> ReplayState | None:
+    return None if d is None else ReplayState(d["position_s"], d["duration_s"], d["rate"], d["paused"])
+
+
 def _info(a: AvatarInfo) -> dict:
-    return {"id": a.avatar_id, "name": a.name, "joints": list(a.joints), "parents": list(a.parents),
-            "offsets_m": [list(o) for o in a.offsets_m]}
+    d = {"id": a.avatar_id, "name": a.name, "joints": list(a.joints), "parents": list(a.parents),
+         "offsets_m": [list(o) for o in a.offsets_m]}
+    if a.replay is not None:
+        d["replay"] = _replay(a.replay)
+    return d
 
 
 def _info_from(d: dict) -> AvatarInfo:
     return AvatarInfo(d["id"], d["name"], tuple(d["joints"]), tuple(d["parents"]),
-                      tuple(tuple(o) for o in d["offsets_m"]))
+                      tuple(tuple(o) for o in d["offsets_m"]), _replay_from(d.get("replay")))
 
 
 def _section(s: AvatarState, info: AvatarInfo | None, q: Quantization) -> dict:
@@ -112,6 +125,8 @@ def to_twin(msg: Any, avatars: dict[int, AvatarInfo] | None = None, quantization
             d["info"] = _info(msg.info)
         if msg.sensor is not None:
             d["sensor"] = msg.sensor
+        if msg.replay is not None:
+            d["replay"] = _replay(msg.replay)
         return d
     if isinstance(msg, Error):
         d = {"type": "error", "code": int(msg.code), "code_name": ErrorCode(msg.code).name.lower(),
@@ -137,6 +152,13 @@ def to_twin(msg: Any, avatars: dict[int, AvatarInfo] | None = None, quantization
         return d
     if isinstance(msg, Calibrate):
         return {"type": "calibrate", "token": msg.token, "avatar": msg.avatar_id}
+    if isinstance(msg, Replay):
+        d = {"type": "replay", "token": msg.token, "avatar": msg.avatar_id, "action": msg.action}
+        if msg.position_s is not None:
+            d["position_s"] = msg.position_s
+        if msg.rate is not None:
+            d["rate"] = msg.rate
+        return d
     raise TypeError(f"no twin for {type(msg).__name__}")
 
 
@@ -165,7 +187,8 @@ def from_twin(t: dict, quantization: Quantization | None = None) -> bytes:
         return assemble_frame_message(t["seq"], t["t_send_s"], sections)
     if kind == "event":
         return encode_event(Event(EventKind(t["event"]), t["avatar"], t["t_s"],
-                                  _info_from(t["info"]) if "info" in t else None, t.get("sensor")))
+                                  _info_from(t["info"]) if "info" in t else None, t.get("sensor"),
+                                  _replay_from(t.get("replay"))))
     if kind == "error":
         return encode_error(t["code"], t["message"], t.get("request"), t["fatal"])
     if kind == "subscribe":
@@ -179,4 +202,6 @@ def from_twin(t: dict, quantization: Quantization | None = None) -> bytes:
                                              t.get("weapon_drawn")))
     if kind == "calibrate":
         return encode_client_message(Calibrate(t["token"], t["avatar"]))
+    if kind == "replay":
+        return encode_client_message(Replay(t["token"], t["avatar"], t["action"], t.get("position_s"), t.get("rate")))
     raise ValueError(f"unknown twin type {kind!r}")

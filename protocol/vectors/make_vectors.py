@@ -22,6 +22,7 @@ import json
 import math
 import re
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +41,8 @@ from avatar_server.wire import (  # noqa: E402
     Event,
     EventKind,
     Hello,
+    Replay,
+    ReplayState,
     SetRate,
     StreamEncoder,
     Subscribe,
@@ -125,7 +128,9 @@ def build() -> dict[str, tuple[bytes, dict]]:
     after = {"frame_key": ["hello"], "frame_delta": ["hello", "frame_key"], "frame_mixed": ["hello", "frame_key"],
              "frame_resync": ["hello"]}
     frames["frame_resync"] = frames["frame_delta"]
-    server = {"hello": encode_hello(hello), **frames}
+    replayed = replace(a, replay=ReplayState(12.5, 64.25, 2.0, False))
+    server = {"hello": encode_hello(hello), **frames,
+              "hello_replay": encode_hello(Hello("avatar-server vectors", 1000.0, (replayed, b)))}
     skel_b2 = AvatarInfo(2, "trainee-2", b.joints, b.parents, tuple(tuple(v * 1.03125 for v in o) for o in b.offsets_m))
     server.update({
         "event_avatar_joined": encode_event(Event(EventKind.AVATAR_JOINED, 3, 1001.0,
@@ -135,6 +140,8 @@ def build() -> dict[str, tuple[bytes, dict]]:
         "event_calibration_changed": encode_event(Event(EventKind.CALIBRATION_CHANGED, 1, 1004.0)),
         "event_source_lost": encode_event(Event(EventKind.SOURCE_LOST, 1, 1005.0, sensor=2)),
         "event_source_back": encode_event(Event(EventKind.SOURCE_BACK, 1, 1005.25, sensor=2)),
+        "event_replay_state": encode_event(Event(EventKind.REPLAY_STATE, 1, 1006.5,
+                                                 replay=ReplayState(30.0, 64.25, 0.5, True))),
         "error_bad_field": encode_error(ErrorCode.BAD_FIELD, "subscribe has unknown field(s) ['rate']", 16),
         "error_unsupported_version": encode_error(ErrorCode.UNSUPPORTED_VERSION,
                                                   "this server speaks protocol 1, not 2", 16),
@@ -155,6 +162,10 @@ def build() -> dict[str, tuple[bytes, dict]]:
         "client_set_rate_full": SetRate(None),
         "client_context": Context("s3cret", 1, casualty_nearby=True, weapon_drawn=False),
         "client_calibrate": Calibrate("s3cret", 2),
+        "client_replay_play": Replay("s3cret", 1, "play"),
+        "client_replay_pause": Replay("s3cret", 1, "pause"),
+        "client_replay_seek": Replay("s3cret", 1, "seek", position_s=42.5),
+        "client_replay_rate": Replay("s3cret", 1, "rate", rate=0.25),
     }
     for name, msg in client.items():
         data = encode_client_message(msg)
@@ -169,6 +180,12 @@ def build() -> dict[str, tuple[bytes, dict]]:
         "reject_no_token": msgpack.packb([19, {"avatar": 1}]),
         "reject_token_not_a_string": msgpack.packb([18, {"token": 42, "avatar": 1, "weapon_drawn": True}]),
         "reject_bad_rate": msgpack.packb([17, {"rate_hz": -5.0}]),
+        "reject_replay_bad_action": msgpack.packb([20, {"token": "s3cret", "avatar": 1, "action": "rewind"}]),
+        "reject_replay_seek_without_position": msgpack.packb([20, {"token": "s3cret", "avatar": 1,
+                                                                   "action": "seek"}]),
+        "reject_replay_rate_too_high": msgpack.packb([20, {"token": "s3cret", "avatar": 1, "action": "rate",
+                                                           "rate": 32.0}]),
+        "reject_replay_no_token": msgpack.packb([20, {"avatar": 1, "action": "pause"}]),
     }
     for name, data in rejects.items():
         try:
