@@ -8,6 +8,7 @@ tick by the avatar's :class:`~avatar_server.wire.StreamEncoder`. Pure.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 from .. import __version__
 from ..wire import (
@@ -16,6 +17,7 @@ from ..wire import (
     Event,
     EventKind,
     Hello,
+    ReplayState,
     Section,
     StreamEncoder,
     encode_event,
@@ -30,10 +32,13 @@ def avatar_info(a: Avatar) -> AvatarInfo:
     return AvatarInfo.from_skeleton(a.id, a.name, a.skeleton)
 
 
-def hello_bytes(avatars: list[Avatar], t_s: float, max_client_message: int) -> bytes:
-    """The hello: this server, its avatars' skeletons and the quantization (SPEC 5)."""
-    return encode_hello(Hello(SERVER_NAME, float(t_s), tuple(avatar_info(a) for a in avatars),
-                              max_client_message=int(max_client_message)))
+def hello_bytes(avatars: list[Avatar], t_s: float, max_client_message: int,
+                replays: dict[int, ReplayState] | None = None) -> bytes:
+    """The hello: this server, its avatars' skeletons (with the replay state of those
+    served from a replay) and the quantization (SPEC 5)."""
+    replays = replays or {}
+    infos = tuple(replace(avatar_info(a), replay=replays.get(a.id)) for a in avatars)
+    return encode_hello(Hello(SERVER_NAME, float(t_s), infos, max_client_message=int(max_client_message)))
 
 
 def event_bytes(kind: EventKind, a: Avatar, t_s: float) -> bytes:

@@ -40,6 +40,7 @@ from ..wire import (
     Event,
     EventKind,
     MsgType,
+    Replay,
     SetRate,
     Subscribe,
     assemble_frame_message,
@@ -86,6 +87,7 @@ class AvatarServer:
         self.ws: Server | None = None
         self._sources: dict[int, asyncio.Task] = {}
         self.device_sources: dict[int, DeviceSource] = {}
+        self.replays: dict[int, list[ReplaySource]] = {}  # avatar id -> its replay sources (kept in step)
         self.device_openers: dict = {}  # tests: hid_opener / serial_opener for the device links
         self._event_tasks: set[asyncio.Task] = set()
         self._loop_task: asyncio.Task | None = None
@@ -258,7 +260,9 @@ class AvatarServer:
                                keep_raw=self.recorder is not None, clock=self.clock, **self.device_openers)
             self.device_sources[aid] = src
         else:
-            src = ReplaySource(a.name, a.data, a.cfg.source, sink, self.clock)
+            src = ReplaySource(a.name, a.data, a.cfg.source, sink, self.clock,
+                               on_wrap=lambda: self._replay_event(aid))
+            self.replays[aid] = [src]
         self._sources[aid] = asyncio.get_running_loop().create_task(src.run(), name=f"source-{a.name}")
 
     def _source_event(self, aid: int, kind: EventKind, role) -> None:
@@ -270,8 +274,24 @@ class AvatarServer:
         self._event_tasks.add(task)
         task.add_done_callback(self._event_tasks.discard)
 
+    def replay_state(self, aid: int, host_s: float | None = None):
+        """The avatar's replay state (its first replay source's; they move in step), or None if live."""
+        srcs = self.replays.get(aid)
+        return srcs[0].state(host_s) if srcs else None
+
+    def _replay_event(self, aid: int) -> None:
+        """A replay wrapped around, or was steered: tell every client (SPEC 7, replay_state)."""
+        if self._stopping or aid not in self.scene.avatars:
+            return
+        now = self.clock()
+        msg = encode_event(Event(EventKind.REPLAY_STATE, aid, float(now), replay=self.replay_state(aid, now)))
+        task = asyncio.get_running_loop().create_task(self._tell_all(msg))
+        self._event_tasks.add(task)
+        task.add_done_callback(self._event_tasks.discard)
+
     async def _remove_avatar(self, aid: int) -> None:
         self.device_sources.pop(aid, None)
+        self.replays.pop(aid, None)
         t = self._sources.pop(aid, None)
         if t is not None:
             t.cancel()
@@ -340,8 +360,10 @@ class AvatarServer:
         _limit_send_buffer(conn, self.config.limits.send_buffer_bytes)
         client = None
         try:
-            await conn.send(codec.hello_bytes(list(self.scene.avatars.values()), self.clock(),
-                                              self.max_client_message))
+            now = self.clock()
+            replays = {aid: self.replay_state(aid, now) for aid in self.scene.avatars if aid in self.replays}
+            await conn.send(codec.hello_bytes(list(self.scene.avatars.values()), now, self.max_client_message,
+                                              replays))
             client = self.broadcaster.add(conn.send, on_error=lambda c, e: log.debug(
                 "send failed", extra={"client": c.id, "error": repr(e)}))
             self._connections[client.id] = conn
@@ -377,7 +399,7 @@ class AvatarServer:
             token = self.config.auth.token
             msg = parse_client_message(message, token, self.max_client_message)
             request = _TYPE_OF[type(msg)]
-            if token is None and isinstance(msg, Context | Calibrate):
+            if token is None and isinstance(msg, Context | Calibrate | Replay):
                 raise ProtocolError(ErrorCode.UNAUTHORIZED, "control messages are disabled: no auth.token configured")
             await self._apply(client, msg)
         except ProtocolError as e:
@@ -429,10 +451,20 @@ class AvatarServer:
                                           "height_m": round(a.skeleton.dims.height, 3)})
             await self._tell_all(codec.event_bytes(EventKind.CALIBRATION_CHANGED, a, self.clock()))
             await self._tell_all(codec.event_bytes(EventKind.SKELETON_CHANGED, a, self.clock()))
+        elif isinstance(msg, Replay):
+            a = self._avatar(msg.avatar_id)
+            srcs = self.replays.get(a.id)
+            if not srcs:
+                raise ProtocolError(ErrorCode.NOT_AVAILABLE, f"avatar {a.name!r} is live (tracker devices), "
+                                                             "not a replay: nothing to play, pause or seek")
+            now = self.clock()
+            for src in srcs:  # one host time for all: they stay in step
+                src.control(msg.action, now, position_s=msg.position_s, rate=msg.rate)
+            self._replay_event(a.id)
 
 
 _TYPE_OF = {Subscribe: int(MsgType.SUBSCRIBE), SetRate: int(MsgType.SET_RATE), Context: int(MsgType.CONTEXT),
-            Calibrate: int(MsgType.CALIBRATE)}
+            Calibrate: int(MsgType.CALIBRATE), Replay: int(MsgType.REPLAY)}
 
 
 def _limit_send_buffer(conn: ServerConnection, size: int) -> None:

@@ -3,7 +3,8 @@
 :func:`load_source` reads a recording or synthesizes a BVH virtual actor into
 :class:`SourceData` (samples sorted by time, plus the body, mounts and floor they
 imply); :class:`ReplayCursor` maps a host-clock time to the samples due by then, with
-rate, loop and seek, and stamps each emitted sample with the host time it was due.
+rate, loop and seek (and play, pause, seek and rate while it runs), and stamps each
+emitted sample with the host time it was due.
 The asyncio task that runs a cursor in real time is :mod:`.replay`.
 
 Emitted samples carry host monotonic timestamps, so a session recorded while serving
@@ -153,44 +154,92 @@ def arrays_from_frames(frames: SensorFrames) -> SampleArrays:
     )
 
 
+def _check_rate(rate: float) -> float:
+    if not (math.isfinite(rate) and rate > 0):
+        raise ValueError(f"replay rate must be > 0, got {rate!r}")
+    return float(rate)
+
+
 class ReplayCursor:
     """Which samples of a source are due at a host time, for real-time replay. Pure.
 
-    Playback position p (seconds into the data, from its first sample) is
-    ``seek_s + (host - start_host_s) * rate``; with loop it wraps every ``period_s``.
+    The playback position p (seconds into the data from its first sample, counting
+    loops) runs at ``rate`` from an anchor: ``p = anchor_pos + (host - anchor_host) *
+    rate``, or stays at ``anchor_pos`` while paused; play, pause, seek and rate move the
+    anchor to the host time they happen at (``host_s``), so the position is continuous
+    except at a seek. With loop it wraps every ``period_s`` (``wraps`` counts the passes
+    begun again, when their first sample is taken).
     Each emitted sample is a copy stamped with the host time it was due.
     """
 
     def __init__(self, data: SourceData, start_host_s: float, *, rate: float = 1.0, loop: bool = True,
                  seek_s: float = 0.0) -> None:
-        if rate <= 0 or not math.isfinite(rate):
-            raise ValueError(f"replay rate must be > 0, got {rate!r}")
-        self.data, self.rate, self.loop = data, float(rate), bool(loop)
-        self.start_host_s = float(start_host_s)
+        self.data, self.rate, self.loop = data, _check_rate(rate), bool(loop)
         a = data.arrays
         self._rel = a.t_s - a.t_s[0]  # (N,) seconds into the data
-        self._seek = float(seek_s) % data.period_s if loop else float(seek_s)
-        self._lap = 0  # completed loops
-        self._i = int(np.searchsorted(self._rel, self._seek, side="left"))
         self._roles = [Role(r) for r in a.role.tolist()]
+        self.paused = False
         self.emitted = 0
+        self.wraps = 0
+        self._start(float(seek_s) % data.period_s if loop else float(seek_s), float(start_host_s))
+
+    def _start(self, position_s: float, host_s: float) -> None:
+        self._anchor_pos, self._anchor_host = position_s, host_s
+        self._lap = 0  # completed loops
+        self._i = int(np.searchsorted(self._rel, position_s, side="left"))
+
+    @property
+    def duration_s(self) -> float:
+        """The length of one pass (the data's span plus one frame interval)."""
+        return self.data.period_s
 
     @property
     def finished(self) -> bool:
         return not self.loop and self._i >= len(self._rel)
 
+    def _position(self, host_s: float) -> float:
+        return self._anchor_pos if self.paused else self._anchor_pos + (host_s - self._anchor_host) * self.rate
+
+    def position_s(self, host_s: float) -> float:
+        """The playback position at a host time, in [0, duration_s]."""
+        p = self._position(host_s)
+        return p % self.duration_s if self.loop else min(max(p, 0.0), self.duration_s)
+
     def _host_time(self, lap: int, i: int) -> float:
-        p = lap * self.data.period_s + self._rel[i] - self._seek
-        return self.start_host_s + p / self.rate
+        p = lap * self.data.period_s + self._rel[i]
+        return self._anchor_host + (p - self._anchor_pos) / self.rate
 
     def next_due_s(self) -> float | None:
-        """Host time of the next sample, or None when a non-looping replay has ended."""
+        """Host time of the next sample; inf while paused; None when a non-looping replay has ended."""
         if self._i >= len(self._rel):
             if not self.loop:
                 return None
             self._lap += 1
             self._i = 0
-        return self._host_time(self._lap, self._i)
+        return math.inf if self.paused else self._host_time(self._lap, self._i)
+
+    # --- control (each at the host time it happens) ---------------------------------------
+
+    def pause(self, host_s: float) -> None:
+        if not self.paused:
+            self._anchor_pos, self._anchor_host = self._position(host_s), host_s
+            self.paused = True
+
+    def play(self, host_s: float) -> None:
+        if self.paused:
+            self._anchor_host = host_s
+            self.paused = False
+
+    def set_rate(self, rate: float, host_s: float) -> None:
+        rate = _check_rate(rate)
+        self._anchor_pos, self._anchor_host = self._position(host_s), host_s
+        self.rate = rate
+
+    def seek(self, position_s: float, host_s: float) -> None:
+        """Jump to ``position_s`` seconds from the start (clamped to [0, duration_s]; a
+        looping replay's end is its start); the next sample is the first at or after it."""
+        p = min(max(float(position_s), 0.0), self.duration_s)
+        self._start(p % self.duration_s if self.loop else p, host_s)
 
     def take_due(self, host_s: float, max_samples: int = 10_000) -> tuple[list[SensorSample], list[bytes | None]]:
         """Every sample due at or before host_s (at most max_samples), stamped with its due time."""
@@ -202,6 +251,8 @@ class ReplayCursor:
             if due is None or due > host_s:
                 break
             i = self._i
+            if i == 0 and self._lap > 0:
+                self.wraps += 1  # the first sample of a new pass: the replay has started over
             g = a.grip[i]
             out.append(SensorSample(self._roles[i], a.position_m[i].copy(), a.orientation_wxyz[i].copy(), due,
                                     bool(a.valid[i]), None if g != g else float(g), int(a.sensor_id[i])))
