@@ -19,9 +19,15 @@ Events update the client's skeletons as they arrive. A delta the decoder cannot 
 
 Server errors (SPEC 8) come out as :class:`ServerError`: from :meth:`AvatarClient.frames`
 (and :meth:`~AvatarClient.recv`, :meth:`~AvatarClient.messages`) when nobody waits for
-them, or from the control call that waits for its answer (``calibrate``, and
-``set_context(..., wait_s=...)``; context has no success reply, so it can only wait
+them, or from the control call that waits for its answer (``calibrate``, ``replay``,
+and ``set_context(..., wait_s=...)``; context has no success reply, so it can only wait
 for an error for a while).
+
+Replays: :attr:`AvatarClient.replays` holds each replayed avatar's last known
+:class:`ReplayState` (from the hello, then every replay_state event);
+:meth:`AvatarClient.replay` plays, pauses, seeks or changes the rate and returns the
+new state; :meth:`AvatarClient.replay_position_s` extrapolates the position to a
+server time (e.g. a frame's ``t_sensor_s``).
 
 Times: ``t_*_s`` from the server are on the server's clock (SPEC 1); ``t_recv_s`` is
 this process's :func:`time.monotonic`. They are compared only when
@@ -54,6 +60,8 @@ from avatar_server.wire import (
     FrameMessage,
     Hello,
     MsgType,
+    Replay,
+    ReplayState,
     SetRate,
     Subscribe,
     encode_client_message,
@@ -232,7 +240,7 @@ class AvatarClient:
 
     hello: the server's hello; avatars: avatar id -> :class:`AvatarInfo`, kept current
     by avatar_joined / avatar_left / skeleton_changed events; token: sent with the
-    control messages (context, calibrate); stats: :class:`ClientStats`.
+    control messages (context, calibrate, replay); stats: :class:`ClientStats`.
     """
 
     def __init__(self, ws: ClientConnection, token: str | None = None, *, max_queue: int = DEFAULT_MAX_QUEUE):
@@ -253,6 +261,7 @@ class AvatarClient:
         self._closing = False
         self._subscription: Subscribe | None = None
         self._waiters: list[_Waiter] = []
+        self._replays: dict[int, tuple[float, ReplayState]] = {}  # avatar -> (server time, state then)
 
     # --- connecting -----------------------------------------------------------------------
 
@@ -319,6 +328,7 @@ class AvatarClient:
         if not isinstance(msg, Hello):
             raise ProtocolMismatch(f"the server's first message is a {type(msg).__name__}, not a hello")
         self.hello, self.t_hello_recv_s = msg, t_recv
+        self._replays = {a.avatar_id: (msg.t_s, a.replay) for a in msg.avatars if a.replay is not None}
         self._clock_shared = 0.0 <= t_recv - msg.t_s <= SHARED_CLOCK_TOLERANCE_S
 
     # --- state ---------------------------------------------------------------------------------
@@ -327,6 +337,18 @@ class AvatarClient:
     def avatars(self) -> dict[int, AvatarInfo]:
         """The avatars the server has now, by id."""
         return dict(self._dec.avatars)
+
+    @property
+    def replays(self) -> dict[int, ReplayState]:
+        """Avatar id -> the last known state of each avatar served from a replay."""
+        return {aid: st for aid, (_, st) in self._replays.items()}
+
+    def replay_position_s(self, avatar: int | str, t_s: float) -> float:
+        """Where an avatar's replay is at server time t_s (seconds from its start),
+        extrapolated from the last replay state at the rate it gave (SPEC 7)."""
+        t0, st = self._replays[self.avatar_id(avatar)]
+        pos = st.position_s if st.paused else st.position_s + (t_s - t0) * st.rate
+        return pos % st.duration_s if st.duration_s > 0 else pos
 
     @property
     def clock_shared(self) -> bool:
@@ -409,6 +431,23 @@ class AvatarClient:
         with self._waiting(MsgType.CALIBRATE, aid) as fut:
             await self._send(msg)
             await asyncio.wait_for(asyncio.shield(fut), timeout_s)
+
+    async def replay(self, avatar: int | str, action: str, *, position_s: float | None = None,
+                     rate: float | None = None, timeout_s: float | None = 10.0) -> ReplayState | None:
+        """Steer an avatar's replay: action "play", "pause", "seek" (to position_s seconds
+        from its start) or "rate" (a speed factor in (0, 16]). A control message: needs
+        the token. Waits for the server's replay_state event and returns the new state;
+        raises ServerError if refused (e.g. not_available for a live avatar). timeout_s
+        None: send and return None."""
+        aid = self.avatar_id(avatar)
+        msg = Replay(self.token or "", aid, action, position_s, rate)
+        if timeout_s is None:
+            await self._send(msg)
+            return None
+        with self._waiting(MsgType.REPLAY, aid) as fut:
+            await self._send(msg)
+            await asyncio.wait_for(asyncio.shield(fut), timeout_s)
+        return self._replays[aid][1]
 
     @contextlib.contextmanager
     def _waiting(self, request: int, avatar_id: int):
@@ -528,8 +567,12 @@ class AvatarClient:
             self.stats.events += 1
             if msg.kind is EventKind.CALIBRATION_CHANGED:
                 self._resolve(MsgType.CALIBRATE, msg.avatar_id, None)
+            elif msg.kind is EventKind.REPLAY_STATE and msg.replay is not None:
+                self._replays[msg.avatar_id] = (msg.t_s, msg.replay)
+                self._resolve(MsgType.REPLAY, msg.avatar_id, None)
             elif msg.kind is EventKind.AVATAR_LEFT:
                 self._rigs.pop(msg.avatar_id, None)
+                self._replays.pop(msg.avatar_id, None)
             self._push(msg)
         elif isinstance(msg, Error):
             self.stats.errors += 1
