@@ -272,3 +272,32 @@ def test_the_configured_rate_is_in_the_hello():
             assert hello.avatars[0].replay.rate == 2.0
 
     asyncio.run(main())
+
+
+def test_pausing_one_of_a_batch_holds_its_sensor_time_while_the_other_plays():
+    base = replay_config()
+    second = replace(base.avatars[0], name="walker2", source=replace(base.avatars[0].source, seek_s=2.0))
+    cfg = replace(base, avatars=(base.avatars[0], second))
+
+    async def main():
+        async with daemon_and_client(cfg) as (srv, ws, dec, hello):
+            ids = {a.name: a.avatar_id for a in hello.avatars}
+            a, b = (srv.scene.avatars[ids[n]] for n in ("walker", "walker2"))
+            assert srv.scene.group_of(a) is srv.scene.group_of(b)  # solved in one batch
+            # a batch waits until every member has had each sensor once: let both start first
+            await recv_until(ws, dec, lambda m: isinstance(m, FrameMessage) and len(m.avatars) == 2, timeout=10)
+            ev = await control(ws, dec, ids["walker2"], "pause")
+            got: dict[int, list[float]] = {ids["walker"]: [], ids["walker2"]: []}
+            end = time.monotonic() + 1.0
+            while (left := end - time.monotonic()) > 0:
+                with contextlib.suppress(TimeoutError):
+                    m = dec.decode(await asyncio.wait_for(ws.recv(), left))
+                    if isinstance(m, FrameMessage):
+                        for s in m.avatars:
+                            got[s.avatar_id].append(s.t_sensor_s)
+            playing, paused = got[ids["walker"]], got[ids["walker2"]]
+            assert len(playing) >= 3 and playing[-1] - ev.t_s > 0.5
+            # the paused one may still get frames (its batch partner ticks), never newer sensor data
+            assert all(t <= ev.t_s for t in paused)
+
+    asyncio.run(main())

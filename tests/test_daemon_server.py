@@ -137,7 +137,9 @@ def test_fifty_clients_get_every_frame_and_a_stalled_one_does_not_slow_them():
     for msgs in received:
         dec = ClientDecoder()
         assert isinstance(dec.decode(msgs[0]), Hello)
-        frames = [dec.decode(m) for m in msgs[1:]]
+        decoded = [dec.decode(m) for m in msgs[1:]]
+        # a looping replay starting over tells every client (replay_state); all else are frames
+        frames = [m for m in decoded if not (isinstance(m, Event) and m.kind == EventKind.REPLAY_STATE)]
         assert all(isinstance(f, FrameMessage) and not f.resync for f in frames)
         seqs = [f.seq for f in frames]
         assert len(seqs) > 20
