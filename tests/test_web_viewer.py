@@ -3,9 +3,10 @@
 The daemon runs a config file with two replayed recordings, in a thread of this process
 (tests/daemon_thread.py), so the solve loop's observers give the server's own solve of
 every frame. The page is opened at the daemon's port; what it decoded (its test hook,
-``window.avatarViewer``) must put the wrists, elbows, knees and head where the server's
-solve of the same frame (same frame number and sensor time) puts them, within 1 cm. A
-daemon restart on the same port must bring the page back by itself. Screenshots are kept
+``window.avatarViewer``) and its posed body meshes must put the wrists, elbows, knees and
+head where the server's solve of the same frame (same frame number and sensor time) puts
+them, within 1 cm. A daemon restart on the same port must bring the page back by itself.
+The replay control's buttons pause, seek, speed up and play the server's replay. Screenshots are kept
 in the test's tmp dir and, when AVATAR_ARTIFACTS names a folder, there too.
 """
 
@@ -143,7 +144,7 @@ def compare_with_server(pg, solves: ServerSolves, avatars: list[dict], rounds: i
             got = pg.evaluate("id => avatarViewer.worldPositions(id)", a["id"])
             want, t_sensor = solves.positions(a["id"], got["frame"])
             assert got["t_sensor_s"] == pytest.approx(t_sensor, abs=1e-9), "not the same frame"
-            views = [("decoded", got["positions"])] + ([("mesh", got["mesh"])] if got["mesh"] else [])
+            views = [("decoded", got["positions"]), ("mesh", got["mesh"])]
             for what, positions in views:
                 for joint in JOINTS:
                     err = float(np.linalg.norm(np.array(positions[joint]) - want[joint]))
@@ -159,6 +160,8 @@ def test_the_page_shows_the_servers_solve_of_each_frame_within_a_centimetre(page
         solves = ServerSolves(daemon)
         avatars = open_viewer(page, daemon.srv.port)
         assert {a["name"] for a in avatars} == {"walker", "sitter"}
+        # the body meshes (GET /avatars/<id>/body.glb) load and are posed: checked below like the decoded joints
+        page.wait_for_function("() => avatarViewer.avatars().every(a => a.mesh)", timeout=PAGE_TIMEOUT_MS)
         worst = compare_with_server(page, solves, avatars)
         assert 0 < worst <= TOLERANCE_M  # really compared: quantization leaves a little error
         rows = [page.evaluate("id => avatarViewer.row(id)", a["id"]) for a in avatars]
@@ -192,10 +195,74 @@ def test_the_page_reconnects_by_itself_after_a_daemon_restart_on_the_same_port(p
         before = {a["id"]: a["frames"] for a in page.evaluate("() => avatarViewer.avatars()")}
         page.wait_for_function("b => avatarViewer.avatars().every(a => a.frames > b[a.id] + 5)", arg=before,
                                timeout=PAGE_TIMEOUT_MS)
+        page.wait_for_function("() => avatarViewer.avatars().every(a => a.mesh)", timeout=PAGE_TIMEOUT_MS)
         # the new daemon's frames are decoded against the hello it sent: the new solve, within 1 cm
         assert compare_with_server(page, solves, page.evaluate("() => avatarViewer.avatars()"), rounds=2) <= TOLERANCE_M
         assert page.locator("#status").get_attribute("data-state") == "open"
         assert page.errors == []
         save_screenshot(page, tmp_path, "viewer-after-restart.png")
+    finally:
+        daemon.close()
+
+
+def test_the_replay_control_pauses_seeks_and_plays_the_servers_replay(page, tmp_path):
+    daemon = start_daemon(tmp_path)
+    try:
+        avatars = {a["name"]: a for a in open_viewer(page, daemon.srv.port)}
+        walker, sitter = avatars["walker"]["id"], avatars["sitter"]["id"]
+        assert all(a["replay"] and a["replay"]["duration_s"] > 1 for a in avatars.values())  # both are replays
+        assert page.locator("#replay").is_visible()
+        page.select_option("#replay-avatar", label="walker")
+
+        def replay(aid: int) -> dict:
+            return page.evaluate("id => avatarViewer.avatars().find(a => a.id === id).replay", aid)
+
+        def frames(aid: int) -> int:
+            return page.evaluate("id => avatarViewer.avatars().find(a => a.id === id).frames", aid)
+
+        page.click("#replay-play")  # pause
+        page.wait_for_function(f"() => avatarViewer.avatars().find(a => a.id === {walker}).replay.paused",
+                               timeout=PAGE_TIMEOUT_MS)
+        time.sleep(0.5)  # frames solved before the pause are still on their way
+        paused_at = page.evaluate("id => avatarViewer.worldPositions(id)", walker)
+        n_walker, n_sitter = frames(walker), frames(sitter)
+        time.sleep(1.5)
+        assert frames(walker) == n_walker, "a paused replay got new frames"
+        assert frames(sitter) > n_sitter, "the other replay stopped too"
+        assert page.evaluate("id => avatarViewer.worldPositions(id)", walker)["t_sensor_s"] == paused_at["t_sensor_s"]
+        assert replay(sitter)["paused"] is False and daemon.srv.replay_state(walker).paused is True
+        assert page.locator("#replay-play").get_attribute("title") == "play"
+
+        page.locator("#replay-seek").fill("2.5")  # seek, still paused
+        page.wait_for_function(f"() => Math.abs(avatarViewer.avatars().find(a => a.id === {walker}).replay.position_s"
+                               " - 2.5) < 1e-6", timeout=PAGE_TIMEOUT_MS)
+        assert replay(walker)["paused"] is True
+        page.select_option("#replay-rate", "2")
+        page.wait_for_function(f"() => avatarViewer.avatars().find(a => a.id === {walker}).replay.rate === 2",
+                               timeout=PAGE_TIMEOUT_MS)
+        page.click("#replay-play")  # play again: new frames, later sensor times, the position moves on from 2.5
+        page.wait_for_function(f"t => avatarViewer.worldPositions({walker}).t_sensor_s > t + 0.5",
+                               arg=paused_at["t_sensor_s"], timeout=PAGE_TIMEOUT_MS)
+        r = replay(walker)
+        assert r["paused"] is False and r["rate"] == 2 and r["position_s"] > 2.5
+        server = daemon.srv.replay_state(walker)  # the server's own replay agrees
+        assert server.paused is False and server.rate == 2 and server.position_s > 2.5
+        assert page.errors == []
+        save_screenshot(page, tmp_path, "viewer-replay.png")
+    finally:
+        daemon.close()
+
+
+def test_the_replay_control_without_the_token_shows_the_servers_refusal(page, tmp_path):
+    daemon = start_daemon(tmp_path)
+    try:
+        page.goto(f"http://127.0.0.1:{daemon.srv.port}/?aa=0")  # no token
+        page.wait_for_function("() => window.avatarViewer && avatarViewer.connected && avatarViewer.avatars().length",
+                               timeout=PAGE_TIMEOUT_MS)
+        page.click("#replay-play")
+        page.wait_for_selector("#errors:not([hidden])", timeout=PAGE_TIMEOUT_MS)
+        text = page.locator("#errors").inner_text()
+        assert "unauthorized" in text and "?token=" in text, text
+        assert all(not a["replay"]["paused"] for a in page.evaluate("() => avatarViewer.avatars()"))
     finally:
         daemon.close()

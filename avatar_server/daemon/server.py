@@ -40,6 +40,7 @@ from ..wire import (
     Event,
     EventKind,
     MsgType,
+    Replay,
     SetRate,
     Subscribe,
     assemble_frame_message,
@@ -49,6 +50,7 @@ from ..wire import (
 )
 from ..wire.messages import FATAL_CODES, MAX_CLIENT_MESSAGE
 from . import codec
+from .bodymesh import BodyMeshes
 from .broadcast import Broadcaster, Client
 from .config import AvatarConfig, Config, ConfigError, SourceConfig, load_config
 from .devices import DeviceSource
@@ -86,11 +88,13 @@ class AvatarServer:
         self.ws: Server | None = None
         self._sources: dict[int, asyncio.Task] = {}
         self.device_sources: dict[int, DeviceSource] = {}
+        self.replays: dict[int, list[ReplaySource]] = {}  # avatar id -> its replay sources (kept in step)
         self.device_openers: dict = {}  # tests: hid_opener / serial_opener for the device links
         self._event_tasks: set[asyncio.Task] = set()
         self._loop_task: asyncio.Task | None = None
         self._connections: dict[int, ServerConnection] = {}
         self._data_cache: dict[tuple, SourceData] = {}
+        self.body_meshes = BodyMeshes()
         self._stop = asyncio.Event()
         self._stopped = False
         self._stopping = False
@@ -114,7 +118,7 @@ class AvatarServer:
         lim = cfg.limits
         self.ws = await serve(
             self._handle, cfg.server.host, cfg.server.port,
-            process_request=make_process_request(self.metrics, self.health, self.web),
+            process_request=make_process_request(self.metrics, self.health, self.body_mesh, self.web),
             compression=None,  # quantized pose bytes barely compress; deflate costs CPU and ~50 KiB per client
             max_size=lim.max_message_bytes * HARD_MESSAGE_CAP_FACTOR,
             max_queue=16,
@@ -208,6 +212,11 @@ class AvatarServer:
                 **({"devices": {self.scene.avatars[aid].name: src.states for aid, src in self.device_sources.items()
                                 if aid in self.scene.avatars}} if self.device_sources else {})}
 
+    async def body_mesh(self, avatar_id: int) -> tuple[str, bytes] | None:
+        """The avatar's body mesh for its current skeleton (GET /avatars/<id>/body.glb)."""
+        a = self.scene.avatars.get(avatar_id)
+        return None if a is None else await self.body_meshes.get(a.skeleton)
+
     # --- avatars and sources --------------------------------------------------------------
 
     def _load_all(self, avatars: tuple[AvatarConfig, ...]) -> dict[str, SourceData]:
@@ -254,7 +263,9 @@ class AvatarServer:
                                keep_raw=self.recorder is not None, clock=self.clock, **self.device_openers)
             self.device_sources[aid] = src
         else:
-            src = ReplaySource(a.name, a.data, a.cfg.source, sink, self.clock)
+            src = ReplaySource(a.name, a.data, a.cfg.source, sink, self.clock,
+                               on_wrap=lambda: self._replay_event(aid))
+            self.replays[aid] = [src]
         self._sources[aid] = asyncio.get_running_loop().create_task(src.run(), name=f"source-{a.name}")
 
     def _source_event(self, aid: int, kind: EventKind, role) -> None:
@@ -266,8 +277,24 @@ class AvatarServer:
         self._event_tasks.add(task)
         task.add_done_callback(self._event_tasks.discard)
 
+    def replay_state(self, aid: int, host_s: float | None = None):
+        """The avatar's replay state (its first replay source's; they move in step), or None if live."""
+        srcs = self.replays.get(aid)
+        return srcs[0].state(host_s) if srcs else None
+
+    def _replay_event(self, aid: int) -> None:
+        """A replay wrapped around, or was steered: tell every client (SPEC 7, replay_state)."""
+        if self._stopping or aid not in self.scene.avatars:
+            return
+        now = self.clock()
+        msg = encode_event(Event(EventKind.REPLAY_STATE, aid, float(now), replay=self.replay_state(aid, now)))
+        task = asyncio.get_running_loop().create_task(self._tell_all(msg))
+        self._event_tasks.add(task)
+        task.add_done_callback(self._event_tasks.discard)
+
     async def _remove_avatar(self, aid: int) -> None:
         self.device_sources.pop(aid, None)
+        self.replays.pop(aid, None)
         t = self._sources.pop(aid, None)
         if t is not None:
             t.cancel()
@@ -336,8 +363,10 @@ class AvatarServer:
         _limit_send_buffer(conn, self.config.limits.send_buffer_bytes)
         client = None
         try:
-            await conn.send(codec.hello_bytes(list(self.scene.avatars.values()), self.clock(),
-                                              self.max_client_message))
+            now = self.clock()
+            replays = {aid: self.replay_state(aid, now) for aid in self.scene.avatars if aid in self.replays}
+            await conn.send(codec.hello_bytes(list(self.scene.avatars.values()), now, self.max_client_message,
+                                              replays))
             client = self.broadcaster.add(conn.send, on_error=lambda c, e: log.debug(
                 "send failed", extra={"client": c.id, "error": repr(e)}))
             self._connections[client.id] = conn
@@ -373,7 +402,7 @@ class AvatarServer:
             token = self.config.auth.token
             msg = parse_client_message(message, token, self.max_client_message)
             request = _TYPE_OF[type(msg)]
-            if token is None and isinstance(msg, Context | Calibrate):
+            if token is None and isinstance(msg, Context | Calibrate | Replay):
                 raise ProtocolError(ErrorCode.UNAUTHORIZED, "control messages are disabled: no auth.token configured")
             await self._apply(client, msg)
         except ProtocolError as e:
@@ -425,10 +454,20 @@ class AvatarServer:
                                           "height_m": round(a.skeleton.dims.height, 3)})
             await self._tell_all(codec.event_bytes(EventKind.CALIBRATION_CHANGED, a, self.clock()))
             await self._tell_all(codec.event_bytes(EventKind.SKELETON_CHANGED, a, self.clock()))
+        elif isinstance(msg, Replay):
+            a = self._avatar(msg.avatar_id)
+            srcs = self.replays.get(a.id)
+            if not srcs:
+                raise ProtocolError(ErrorCode.NOT_AVAILABLE, f"avatar {a.name!r} is live (tracker devices), "
+                                                             "not a replay: nothing to play, pause or seek")
+            now = self.clock()
+            for src in srcs:  # one host time for all: they stay in step
+                src.control(msg.action, now, position_s=msg.position_s, rate=msg.rate)
+            self._replay_event(a.id)
 
 
 _TYPE_OF = {Subscribe: int(MsgType.SUBSCRIBE), SetRate: int(MsgType.SET_RATE), Context: int(MsgType.CONTEXT),
-            Calibrate: int(MsgType.CALIBRATE)}
+            Calibrate: int(MsgType.CALIBRATE), Replay: int(MsgType.REPLAY)}
 
 
 def _limit_send_buffer(conn: ServerConnection, size: int) -> None:
