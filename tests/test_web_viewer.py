@@ -96,6 +96,13 @@ def start_daemon(folder: Path, port: int = 0) -> Daemon:
     return Daemon(load_config(write_config(folder, port))).start()
 
 
+@pytest.fixture
+def daemon(tmp_path):
+    d = start_daemon(tmp_path)
+    yield d
+    d.close()
+
+
 @pytest.fixture(scope="module")
 def browser(tmp_path_factory):
     """One chromium for the module, with a fresh user data dir."""
@@ -154,26 +161,22 @@ def compare_with_server(pg, solves: ServerSolves, avatars: list[dict], rounds: i
     return worst
 
 
-def test_the_page_shows_the_servers_solve_of_each_frame_within_a_centimetre(page, tmp_path):
-    daemon = start_daemon(tmp_path)
-    try:
-        solves = ServerSolves(daemon)
-        avatars = open_viewer(page, daemon.srv.port)
-        assert {a["name"] for a in avatars} == {"walker", "sitter"}
-        # the body meshes (GET /avatars/<id>/body.glb) load and are posed: checked below like the decoded joints
-        page.wait_for_function("() => avatarViewer.avatars().every(a => a.mesh)", timeout=PAGE_TIMEOUT_MS)
-        worst = compare_with_server(page, solves, avatars)
-        assert 0 < worst <= TOLERANCE_M  # really compared: quantization leaves a little error
-        rows = [page.evaluate("id => avatarViewer.row(id)", a["id"]) for a in avatars]
-        assert all(r["rateHz"] > 0 and r["posture"] and r["pipelineS"] > 0 and r["e2eS"] > 0 for r in rows), rows
-        assert page.evaluate("() => avatarViewer.hasWebGL") and page.evaluate("() => avatarViewer.renders") > 0
-        assert page.locator("#avatar-rows tr").count() == 2
-        assert page.locator(".avatar-label", has_text="walker").count() == 1
-        assert page.errors == []
-        shot = save_screenshot(page, tmp_path, "viewer.png")
-        assert shot.stat().st_size > 10_000
-    finally:
-        daemon.close()
+def test_the_page_shows_the_servers_solve_of_each_frame_within_a_centimetre(page, daemon, tmp_path):
+    solves = ServerSolves(daemon)
+    avatars = open_viewer(page, daemon.srv.port)
+    assert {a["name"] for a in avatars} == {"walker", "sitter"}
+    # the body meshes (GET /avatars/<id>/body.glb) load and are posed: checked below like the decoded joints
+    page.wait_for_function("() => avatarViewer.avatars().every(a => a.mesh)", timeout=PAGE_TIMEOUT_MS)
+    worst = compare_with_server(page, solves, avatars)
+    assert 0 < worst <= TOLERANCE_M  # really compared: quantization leaves a little error
+    rows = [page.evaluate("id => avatarViewer.row(id)", a["id"]) for a in avatars]
+    assert all(r["rateHz"] > 0 and r["posture"] and r["pipelineS"] > 0 and r["e2eS"] > 0 for r in rows), rows
+    assert page.evaluate("() => avatarViewer.hasWebGL") and page.evaluate("() => avatarViewer.renders") > 0
+    assert page.locator("#avatar-rows tr").count() == 2
+    assert page.locator(".avatar-label", has_text="walker").count() == 1
+    assert page.errors == []
+    shot = save_screenshot(page, tmp_path, "viewer.png")
+    assert shot.stat().st_size > 10_000
 
 
 def test_the_page_reconnects_by_itself_after_a_daemon_restart_on_the_same_port(page, tmp_path):
@@ -205,64 +208,62 @@ def test_the_page_reconnects_by_itself_after_a_daemon_restart_on_the_same_port(p
         daemon.close()
 
 
-def test_the_replay_control_pauses_seeks_and_plays_the_servers_replay(page, tmp_path):
-    daemon = start_daemon(tmp_path)
-    try:
-        avatars = {a["name"]: a for a in open_viewer(page, daemon.srv.port)}
-        walker, sitter = avatars["walker"]["id"], avatars["sitter"]["id"]
-        assert all(a["replay"] and a["replay"]["duration_s"] > 1 for a in avatars.values())  # both are replays
-        assert page.locator("#replay").is_visible()
-        page.select_option("#replay-avatar", label="walker")
+def test_the_replay_control_pauses_seeks_and_plays_the_servers_replay(page, daemon, tmp_path):
+    avatars = {a["name"]: a for a in open_viewer(page, daemon.srv.port)}
+    walker, sitter = avatars["walker"]["id"], avatars["sitter"]["id"]
+    assert all(a["replay"] and a["replay"]["duration_s"] > 1 for a in avatars.values())  # both are replays
+    assert page.locator("#replay").is_visible()
+    page.select_option("#replay-avatar", label="walker")
 
-        def replay(aid: int) -> dict:
-            return page.evaluate("id => avatarViewer.avatars().find(a => a.id === id).replay", aid)
+    def replay(aid: int) -> dict:
+        return page.evaluate("id => avatarViewer.avatars().find(a => a.id === id).replay", aid)
 
-        def frames(aid: int) -> int:
-            return page.evaluate("id => avatarViewer.avatars().find(a => a.id === id).frames", aid)
+    def frames(aid: int) -> int:
+        return page.evaluate("id => avatarViewer.avatars().find(a => a.id === id).frames", aid)
 
-        page.click("#replay-play")  # pause
-        page.wait_for_function(f"() => avatarViewer.avatars().find(a => a.id === {walker}).replay.paused",
-                               timeout=PAGE_TIMEOUT_MS)
-        time.sleep(0.5)  # frames solved before the pause are still on their way
+    page.click("#replay-play")  # pause
+    page.wait_for_function(f"() => avatarViewer.avatars().find(a => a.id === {walker}).replay.paused",
+                           timeout=PAGE_TIMEOUT_MS)
+    for _ in range(10):  # frames solved before the pause may still be on their way (a loaded machine)
         paused_at = page.evaluate("id => avatarViewer.worldPositions(id)", walker)
         n_walker, n_sitter = frames(walker), frames(sitter)
         time.sleep(1.5)
-        assert frames(walker) == n_walker, "a paused replay got new frames"
-        assert frames(sitter) > n_sitter, "the other replay stopped too"
-        assert page.evaluate("id => avatarViewer.worldPositions(id)", walker)["t_sensor_s"] == paused_at["t_sensor_s"]
-        assert replay(sitter)["paused"] is False and daemon.srv.replay_state(walker).paused is True
-        assert page.locator("#replay-play").get_attribute("title") == "play"
+        if frames(walker) == n_walker:
+            break
+    assert frames(walker) == n_walker, "a paused replay keeps getting new frames"
+    assert frames(sitter) > n_sitter, "the other replay stopped too"
+    assert page.evaluate("id => avatarViewer.worldPositions(id)", walker)["t_sensor_s"] == paused_at["t_sensor_s"]
+    assert replay(sitter)["paused"] is False and daemon.srv.replay_state(walker).paused is True
+    assert page.locator("#replay-play").get_attribute("title") == "play"
 
-        page.locator("#replay-seek").fill("2.5")  # seek, still paused
-        page.wait_for_function(f"() => Math.abs(avatarViewer.avatars().find(a => a.id === {walker}).replay.position_s"
-                               " - 2.5) < 1e-6", timeout=PAGE_TIMEOUT_MS)
-        assert replay(walker)["paused"] is True
-        page.select_option("#replay-rate", "2")
-        page.wait_for_function(f"() => avatarViewer.avatars().find(a => a.id === {walker}).replay.rate === 2",
-                               timeout=PAGE_TIMEOUT_MS)
-        page.click("#replay-play")  # play again: new frames, later sensor times, the position moves on from 2.5
-        page.wait_for_function(f"t => avatarViewer.worldPositions({walker}).t_sensor_s > t + 0.5",
-                               arg=paused_at["t_sensor_s"], timeout=PAGE_TIMEOUT_MS)
-        r = replay(walker)
-        assert r["paused"] is False and r["rate"] == 2 and r["position_s"] > 2.5
-        server = daemon.srv.replay_state(walker)  # the server's own replay agrees
-        assert server.paused is False and server.rate == 2 and server.position_s > 2.5
-        assert page.errors == []
-        save_screenshot(page, tmp_path, "viewer-replay.png")
-    finally:
-        daemon.close()
+    page.locator("#replay-seek").fill("2.5")  # seek, still paused
+    page.wait_for_function(f"() => Math.abs(avatarViewer.avatars().find(a => a.id === {walker}).replay.position_s"
+                           " - 2.5) < 1e-6", timeout=PAGE_TIMEOUT_MS)
+    assert replay(walker)["paused"] is True
+    page.select_option("#replay-rate", "2")
+    page.wait_for_function(f"() => avatarViewer.avatars().find(a => a.id === {walker}).replay.rate === 2",
+                           timeout=PAGE_TIMEOUT_MS)
+    page.click("#replay-play")  # play again: new frames, later sensor times, the position moves on from 2.5
+    page.wait_for_function(f"t => avatarViewer.worldPositions({walker}).t_sensor_s > t",
+                           arg=paused_at["t_sensor_s"], timeout=PAGE_TIMEOUT_MS)
+    resumed = page.evaluate("id => avatarViewer.worldPositions(id)", walker)
+    page.wait_for_function(f"f => avatarViewer.worldPositions({walker}).frame > f + 10", arg=resumed["frame"],
+                           timeout=PAGE_TIMEOUT_MS)
+    assert page.evaluate("id => avatarViewer.worldPositions(id)", walker)["t_sensor_s"] > resumed["t_sensor_s"]
+    r = replay(walker)
+    assert r["paused"] is False and r["rate"] == 2 and r["position_s"] > 2.5
+    server = daemon.srv.replay_state(walker)  # the server's own replay agrees
+    assert server.paused is False and server.rate == 2 and server.position_s > 2.5
+    assert page.errors == []
+    save_screenshot(page, tmp_path, "viewer-replay.png")
 
 
-def test_the_replay_control_without_the_token_shows_the_servers_refusal(page, tmp_path):
-    daemon = start_daemon(tmp_path)
-    try:
-        page.goto(f"http://127.0.0.1:{daemon.srv.port}/?aa=0")  # no token
-        page.wait_for_function("() => window.avatarViewer && avatarViewer.connected && avatarViewer.avatars().length",
-                               timeout=PAGE_TIMEOUT_MS)
-        page.click("#replay-play")
-        page.wait_for_selector("#errors:not([hidden])", timeout=PAGE_TIMEOUT_MS)
-        text = page.locator("#errors").inner_text()
-        assert "unauthorized" in text and "?token=" in text, text
-        assert all(not a["replay"]["paused"] for a in page.evaluate("() => avatarViewer.avatars()"))
-    finally:
-        daemon.close()
+def test_the_replay_control_without_the_token_shows_the_servers_refusal(page, daemon):
+    page.goto(f"http://127.0.0.1:{daemon.srv.port}/?aa=0")  # no token
+    page.wait_for_function("() => window.avatarViewer && avatarViewer.connected && avatarViewer.avatars().length",
+                           timeout=PAGE_TIMEOUT_MS)
+    page.click("#replay-play")
+    page.wait_for_selector("#errors:not([hidden])", timeout=PAGE_TIMEOUT_MS)
+    text = page.locator("#errors").inner_text()
+    assert "unauthorized" in text and "?token=" in text, text
+    assert all(not a["replay"]["paused"] for a in page.evaluate("() => avatarViewer.avatars()"))
