@@ -2,7 +2,7 @@
 // exposes a small read-only hook for tests and the console, window.avatarViewer.
 //
 // URL parameters: token=... (the daemon's control token, for the replay control),
-// ws=ws://host:port/ (another daemon than the page's own).
+// ws=ws://host:port/ (another daemon than the page's own), aa=0 (no antialiasing).
 
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
 
@@ -16,8 +16,8 @@ const COLORS = ['#4fc3f7', '#ffb74d', '#81c784', '#f06292', '#ba68c8', '#fff176'
 const STALE_AGE_MS = 100; // as the Python client: not valid, or the newest sample this old
 const WINDOW_S = 1.0; // rate and latency are over the last second of frames
 const PANEL_PERIOD_MS = 250;
-const FIT_WAIT_S = 1.5;
-const MESH_RETRIES_S = [2, 5, 10]; // the first camera fit waits at most this long for every avatar's first frame
+const FIT_WAIT_S = 1.5; // the first camera fit waits at most this long for every avatar's first frame
+const MESH_RETRIES_S = [1, 2, 4, 8, 15]; // a failed body.glb load (not a 404) is tried again after these, then every 15 s
 export const TEST_JOINTS = ['l_radiocarpal', 'r_radiocarpal', 'l_elbow', 'r_elbow', 'l_knee', 'r_knee', 'skullbase'];
 
 const params = new URLSearchParams(window.location.search);
@@ -76,9 +76,10 @@ function loadMesh(view, attempt = 0) {
   view.loadMesh(loader, `avatars/${view.info.id}/body.glb`).then((ok) => {
     if (ok || view.disposed) return;
     console.info(`showing ${view.info.name} as a stick figure: ${view.meshError}`);
-    // a daemon still building the mesh, or restarting, may answer later; a 404 will not change
-    if (attempt < MESH_RETRIES_S.length && !/\b404\b/.test(view.meshError)) {
-      setTimeout(() => loadMesh(view, attempt + 1), 1000 * MESH_RETRIES_S[attempt]);
+    // a daemon restarting, or still building the mesh (a slow first build can outlast the
+    // HTTP request), answers later: try again with backoff; a 404 will not change
+    if (!/\b404\b/.test(view.meshError)) {
+      setTimeout(() => loadMesh(view, attempt + 1), 1000 * MESH_RETRIES_S[Math.min(attempt, MESH_RETRIES_S.length - 1)]);
     }
   });
 }
@@ -120,12 +121,12 @@ function onHello(msg, tRecvS) {
       removeAvatar(info.id);
       entry = undefined;
     }
+    if (entry && !entry.view.meshLoading) loadMesh(entry.view); // kept from the last connection, still without its mesh
     entry = entry ?? addAvatar(info, i);
     entry.view.info = info;
     entry.lost.clear();
     entry.firstRecvS = null;
     setReplay(entry, info.replay, msg.t_s);
-    if (!entry.view.nodes) loadMesh(entry.view);
   });
   refreshAvatarList();
 }
