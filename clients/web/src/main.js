@@ -73,13 +73,16 @@ function addAvatar(info, index, old) {
 
 /** The avatar's body mesh; until it loads (or when the daemon has none: 404) a stick figure. */
 function loadMesh(view, attempt = 0) {
+  clearTimeout(view.retryTimer); // one chain of attempts per avatar
   view.loadMesh(loader, `avatars/${view.info.id}/body.glb`).then((ok) => {
     if (ok || view.disposed) return;
     console.info(`showing ${view.info.name} as a stick figure: ${view.meshError}`);
     // a daemon restarting, or still building the mesh (a slow first build can outlast the
     // HTTP request), answers later: try again with backoff; a 404 will not change
     if (!/\b404\b/.test(view.meshError)) {
-      setTimeout(() => loadMesh(view, attempt + 1), 1000 * MESH_RETRIES_S[Math.min(attempt, MESH_RETRIES_S.length - 1)]);
+      clearTimeout(view.retryTimer);
+      view.retryTimer = setTimeout(() => loadMesh(view, attempt + 1),
+        1000 * MESH_RETRIES_S[Math.min(attempt, MESH_RETRIES_S.length - 1)]);
     }
   });
 }
