@@ -2,7 +2,7 @@
 // exposes a small read-only hook for tests and the console, window.avatarViewer.
 //
 // URL parameters: token=... (the daemon's control token, for the replay control),
-// ws=ws://host:port/ (another daemon than the page's own), aa=0 (no antialiasing).
+// ws=ws://host:port/ (another daemon than the page's own), aa=0 (no antialiasing), scale=0.5 (pixel ratio).
 
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
 
@@ -27,7 +27,9 @@ const url = params.get('ws') ?? websocketUrl(window.location);
 const panel = new Panel(document, { onReplay: sendReplay });
 let stage = null;
 try {
-  stage = new Stage(document.getElementById('scene'), { antialias: params.get('aa') !== '0' });
+  stage = new Stage(document.getElementById('scene'), {
+    antialias: params.get('aa') !== '0', ...(params.has('scale') ? { pixelRatio: Number(params.get('scale')) } : {}),
+  });
 } catch (e) {
   document.getElementById('scene').append(Object.assign(document.createElement('p'), {
     className: 'no-webgl', textContent: `No 3-D view (${e.message}); the panel below still shows the live data.`,
@@ -292,6 +294,7 @@ window.avatarViewer = Object.freeze({
   get stats() { return { ...conn.stats }; },
   get renders() { return stage ? stage.frames : 0; },
   get fps() { return stage ? stage.fps : 0; },
+  get renderMs() { return stage ? stage.renderMs : null; },
   get hasWebGL() { return stage !== null; },
   /** [{id, name, frames, mesh (body.glb loaded), meshError, replay (extrapolated to now or null)}] */
   avatars() {

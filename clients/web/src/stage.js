@@ -13,10 +13,10 @@ const FOLLOW_TIME_S = 1.0; // the camera's easing time constant while it follows
 
 export class Stage {
   /** Throws when WebGL is not available (the caller shows a message; the panel still works). */
-  constructor(container, { antialias = true } = {}) {
+  constructor(container, { antialias = true, pixelRatio = Math.min(window.devicePixelRatio, 2) } = {}) {
     this.container = container;
     this.renderer = new THREE.WebGLRenderer({ antialias });
-    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
+    this.renderer.setPixelRatio(pixelRatio);
     container.append(this.renderer.domElement);
     this.labels = new CSS2DRenderer();
     this.labels.domElement.className = 'label-layer';
@@ -93,6 +93,7 @@ export class Stage {
     this.controls.update();
     this.renderer.render(this.scene, this.camera);
     this.labels.render(this.scene, this.camera);
+    this.renderMs = performance.now() - t;
     this.frames += 1;
     this.renderTimes.push(t);
     while (this.renderTimes[0] < t - 1000) this.renderTimes.shift();
