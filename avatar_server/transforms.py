@@ -20,12 +20,23 @@ _EYE3 = np.eye(3)
 # each of [diagonal (3), product + s k (3), product - s k (3)] goes in the row-major matrix
 _ROT_I, _ROT_J, _ROT_S = np.array([0, 0, 1]), np.array([1, 2, 2]), np.array([2, 1, 0])
 _ROT_PERM = np.array([0, 6, 4, 3, 1, 8, 7, 5, 2])
+# Small arrays (a live tick's few avatars) pay per numpy call, large ones (crowds, whole
+# clips) per byte moved: below this many elements the products gather their operands
+# with index arrays (few calls, more copying), above it they work on strided views.
+_SMALL = 768
+_CROSS_A, _CROSS_B = np.array([1, 2, 0]), np.array([2, 0, 1])
+# Hamilton product as out[k] = sum_m sign[k, m] a[ia[k, m]] b[ib[k, m]]
+_QM_A = np.array([[0, 1, 2, 3], [0, 1, 2, 3], [0, 2, 3, 1], [0, 3, 1, 2]])
+_QM_B = np.array([[0, 1, 2, 3], [1, 0, 3, 2], [2, 0, 1, 3], [3, 0, 2, 1]])
+_QM_SIGN = np.array([[1, -1, -1, -1], [1, 1, 1, -1], [1, 1, 1, -1], [1, 1, 1, -1]], dtype=float)
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b for (..., 3) arrays (broadcasting); a leaner np.cross for the hot path."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
+    if a.size + b.size <= _SMALL:
+        return a[..., _CROSS_A] * b[..., _CROSS_B] - a[..., _CROSS_B] * b[..., _CROSS_A]
     out = np.empty(np.broadcast_shapes(a.shape, b.shape))
     out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
     out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
@@ -82,6 +93,8 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a * b of (w, x, y, z) quaternions: rotate by b, then by a."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
+    if a.size + b.size <= _SMALL:
+        return (a[..., _QM_A] * b[..., _QM_B] * _QM_SIGN).sum(axis=-1)
     aw, ax, ay, az = np.moveaxis(a, -1, 0)
     bw, bx, by, bz = np.moveaxis(b, -1, 0)
     return np.stack(

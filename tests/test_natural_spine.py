@@ -109,3 +109,29 @@ def test_a_smooth_head_path_gives_a_smooth_spine(model):
         steps[n] = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=-2, axis2=-1) - 1) / 2, -1, 1))).max()
     assert steps[600] < 3.0
     assert steps[1200] < 0.6 * steps[600]  # halving the step halves the turn: no jumps
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-9, 0.05, 0.4])
+def test_closed_form_chain_equals_the_matrix_chain(model, scale):
+    """The solver's closed-form chain (shared-axis Rodrigues sums, quaternions) gives the
+    skull base, vt1 and the neck rotation the explicit 24-matrix chain gives, for one
+    skeleton and for a batch of different ones, from zero bend to large ones."""
+    from avatar_server.solvers.batch import SkeletonBatch
+    from avatar_server.solvers.natural_spine import _chain_rotations, _skull_base, _trunk_points
+    from avatar_server.transforms import matrix_from_quat, quat_from_matrix
+
+    rng = np.random.default_rng(11)
+    tall = SpineModel(SkeletonBatch([build_skeleton(BodyDimensions(height=h)) for h in (1.5, 1.7, 1.95)]))
+    for m in (model, tall):
+        lum, tho = rng.normal(size=(2, 5, 3, 3)) * scale
+        head_rel = matrix_from_rotvec(rng.normal(size=(5, 3, 3)))
+        chain = _chain_rotations(m, lum, tho)
+        skull, neck = _skull_base(m, chain, head_rel)
+        f_skull, to_vt1, q_vt1, f_neck = _trunk_points(m, np.stack([lum, tho], axis=-2), quat_from_matrix(head_rel))
+        vt1_rot = matrix_from_quat(q_vt1)
+        vt1 = to_vt1 - (vt1_rot @ m.vc7_offset[..., None])[..., 0]
+        vt1_ref = np.einsum("...kij,...kj->...i", chain[..., :-1, :, :], m.offsets[..., :16, :])
+        np.testing.assert_allclose(f_skull, skull, atol=1e-12)
+        np.testing.assert_allclose(f_neck, neck, atol=1e-12)
+        np.testing.assert_allclose(vt1, vt1_ref, atol=1e-12)
+        np.testing.assert_allclose(vt1_rot, chain[..., -1, :, :], atol=1e-12)

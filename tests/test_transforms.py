@@ -504,3 +504,19 @@ def test_quat_angle_treats_q_and_minus_q_as_equal():
     np.testing.assert_allclose(quat_angle(q, -q), 0.0, atol=1e-6)
     r = quat_from_axis_angle(normalize(rng.normal(size=(200, 3))), 0.7)
     np.testing.assert_allclose(quat_angle(q, quat_multiply(q, r)), 0.7, atol=1e-9)
+
+
+@pytest.mark.parametrize("n", [1, 7, 400])
+def test_small_and_large_batches_take_the_same_products(n):
+    """cross and quat_multiply gather operands differently below and above a size
+    threshold; both ways agree with the definitions."""
+    from avatar_server.transforms import cross, quat_multiply
+
+    rng = np.random.default_rng(n)
+    a, b = rng.normal(size=(2, n, 3))
+    np.testing.assert_allclose(cross(a, b), np.cross(a, b), atol=1e-12)
+    p, q = rng.normal(size=(2, n, 4))
+    pw, pv, qw, qv = p[:, 0], p[:, 1:], q[:, 0], q[:, 1:]
+    expected = np.concatenate([(pw * qw - np.sum(pv * qv, axis=1))[:, None],
+                               pw[:, None] * qv + qw[:, None] * pv + np.cross(pv, qv)], axis=1)
+    np.testing.assert_allclose(quat_multiply(p, q), expected, atol=1e-12)

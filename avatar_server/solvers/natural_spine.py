@@ -21,7 +21,15 @@ from functools import cached_property
 import numpy as np
 
 from ..skeleton import Skeleton
-from ..transforms import matrix_from_rotvec, norm, rotation_between, rotvec_from_matrix, swing_twist
+from ..transforms import (
+    cross,
+    matrix_from_quat,
+    matrix_from_rotvec,
+    norm,
+    quat_from_matrix,
+    quat_multiply,
+    rotvec_from_matrix,
+)
 from .spine import CERVICAL, SpineJoints
 
 N_LUMBAR = 5
@@ -36,7 +44,7 @@ class NaturalSpineParams:
     neck_share: float = 0.65
     prior_weight_m: float = 0.05  # how strongly (m of skull-base error per rad) the bend prior holds
     damping: float = 1e-5  # Levenberg-Marquardt damping (m^2 per rad^2)
-    iterations: int = 3
+    iterations: int = 4
 
 
 @dataclass(frozen=True)
@@ -79,6 +87,47 @@ class SpineModel(SpineJoints):
         w = np.linspace(0.6, 1.4, len(CERVICAL))
         return w / w.sum() * self.params.neck_share
 
+    @cached_property
+    def cervical_cumulative(self) -> np.ndarray:
+        """How much of the neck rotation each cervical joint's frame has turned (vc7 .. vc1)."""
+        return np.cumsum(self.cervical_weights)
+
+    @cached_property
+    def chain_multipliers(self) -> np.ndarray:
+        """(3, 2, 12): for the lumbar, thoracic and neck chains, the multiple k of the chain's
+        per-segment rotation vector that turns each offset (zero-padded), and k^2 / 2."""
+        k = np.zeros((3, N_THORACIC))
+        k[0, :N_LUMBAR] = np.arange(1, N_LUMBAR + 1)
+        k[1] = np.arange(1, N_THORACIC + 1)
+        k[2, :len(CERVICAL)] = self.cervical_cumulative
+        return np.stack([k, 0.5 * k * k], axis=-2)
+
+    @cached_property
+    def vc7_offset(self) -> np.ndarray:
+        """vc7's offset from vt1 (the last one the thoracic chain carries)."""
+        return self.offsets[..., N_LUMBAR + N_THORACIC - 1, :]
+
+    @cached_property
+    def bend_map(self) -> np.ndarray:
+        """(4, 6): the unknowns (lumbar bend x, z; thoracic's own bend x, z) to the per-segment
+        lumbar and thoracic rotation vectors' bend parts (thoracic = ratio x lumbar + its own)."""
+        ratio = self.params.thoracic_bend_ratio
+        m = np.zeros((4, 6))
+        m[0, 0], m[1, 2] = 1.0, 1.0
+        m[0, 3], m[1, 5], m[2, 3], m[3, 5] = ratio, ratio, 1.0, 1.0
+        return m
+
+    @cached_property
+    def chain_offsets(self) -> np.ndarray:
+        """(3, 12, 3) or (B, 3, 12, 3): the offsets each chain carries, as :attr:`chain_multipliers`."""
+        off = self.offsets
+        nl, nt, nc = N_LUMBAR, N_THORACIC, len(CERVICAL)
+        out = np.zeros(off.shape[:-2] + (3, N_THORACIC, 3))
+        out[..., 0, :nl, :] = off[..., :nl, :]
+        out[..., 1, :, :] = off[..., nl:nl + nt, :]
+        out[..., 2, :nc, :] = off[..., nl + nt:, :]
+        return out
+
 
 _K_CHAIN = np.concatenate([np.arange(1, N_LUMBAR + 1), np.arange(1, N_THORACIC + 1)]).astype(float)[:, None]
 
@@ -99,16 +148,72 @@ def _skull_base(model: SpineModel, chain: np.ndarray, head_rel: np.ndarray) -> t
     ``head_rel`` (..., 3, 3) relative to the root (leading axes broadcast)."""
     vt1 = chain[..., -1, :, :]
     neck_rv = rotvec_from_matrix(np.swapaxes(vt1, -1, -2) @ head_rel)  # (..., 3)
-    cum = np.cumsum(model.cervical_weights)
+    cum = model.cervical_cumulative
     neck = vt1[..., None, :, :] @ matrix_from_rotvec(neck_rv[..., None, :] * cum[:, None])  # (..., 7, 3, 3)
     carriers = np.concatenate([chain, neck], axis=-3)  # (..., 24, 3, 3): carry vl4..skullbase offsets
     pos = np.einsum("...kij,...kj->...i", carriers, model.offsets)
     return pos, neck_rv
 
 
+def _sinc(a: np.ndarray) -> np.ndarray:
+    """sin(a) / a for a >= 0, 1 at 0 (sin(x) is x exactly for x this small); np.sinc costs
+    ten times more calls."""
+    a = a + 1e-300
+    return np.sin(a) / a
+
+
+def _rodrigues_sums(r: np.ndarray, k: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """sum_i exp(k_ci r_c) offsets_ci for C chains at once: rotation vectors r (..., C, 3),
+    multipliers k (C, 2, n) as [k, k^2 / 2], offsets (C, n, 3) or (B, C, n, 3) (zero-padded
+    rows add nothing).
+    Every rotation of a chain shares its axis, so a chain's sum is V0 + r x (V1 + r x V2)
+    with V1 = sum sin(k t)/t o, V2 = sum (1 - cos(k t))/t^2 o (t = |r|; finite at t = 0):
+    exact, and no (n, 3, 3) matrices."""
+    sinc = _sinc((norm(r)[..., None, None] * _HALVES) * k[:, :1])  # (..., C, 2, n): at k t, k t / 2
+    coef = sinc**_POWERS * k
+    v = np.matmul(coef, offsets)  # (..., C, 2, 3)
+    return offsets.sum(axis=-2) + cross(r, v[..., 0, :] + cross(r, v[..., 1, :]))
+
+
+def _rotvec_of_unit_quat(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (angle in [0, pi]) of unit (w, x, y, z) quaternions."""
+    v = q[..., 1:] * np.copysign(1.0, q[..., :1])
+    s = norm(v)[..., None] + 1e-300
+    return v * (2.0 * np.arctan2(s, np.abs(q[..., :1])) / s)
+
+
+def _trunk_points(model: SpineModel, trunk: np.ndarray, head_rel_q: np.ndarray):
+    """The chain for per-segment lumbar and thoracic rotation vectors ``trunk`` (..., 2, 3)
+    and the head's (w, x, y, z) rotation relative to the root, without building the chain's
+    matrices (what :func:`_skull_base` gives for :func:`_chain_rotations`, to rounding).
+
+    Returns the skull base position (..., 3) relative to vl5 in the root frame, the same
+    for vt1 plus vt1's turned :attr:`SpineModel.vc7_offset`, vt1's (w, x, y, z) rotation
+    (..., 4) relative to the root, and the neck's rotation vector (..., 3) in vt1's frame."""
+    t = norm(trunk)[..., None] * _HALF_TURNS
+    q = np.concatenate([np.cos(t), _HALF_TURNS * _sinc(t) * trunk], axis=-1)  # vl1 / vl5, vt1 / vl1
+    q_lum = q[..., 0, :]
+    q_vt1 = quat_multiply(q_lum, q[..., 1, :])
+    neck = _rotvec_of_unit_quat(quat_multiply(q_vt1 * _CONJ, head_rel_q))
+    sums = _rodrigues_sums(np.concatenate([trunk, neck[..., None, :]], axis=-2), model.chain_multipliers,
+                           model.chain_offsets)  # (..., 3, 3): lumbar, thoracic, neck, each in its base frame
+    # the thoracic sum turned from vl1's frame, the neck's from vt1's
+    carry = np.concatenate([q_lum[..., None, :], q_vt1[..., None, :]], axis=-2)
+    u = carry[..., 1:]
+    w = sums[..., 1:, :]
+    turned = w + 2.0 * cross(u, carry[..., :1] * w + cross(u, w))
+    to_vt1 = sums[..., 0, :] + turned[..., 0, :]  # up to vt1's centre plus vt1's turned vc7 offset
+    return to_vt1 + turned[..., 1, :], to_vt1, q_vt1, neck
+
+
+_HALF_TURNS = np.array([[0.5 * N_LUMBAR], [0.5 * N_THORACIC]])
+_HALVES = np.array([[1.0], [0.5]])
+_POWERS = np.array([[1], [2]])
+_CONJ = np.array([1.0, -1.0, -1.0, -1.0])
+
+
 _EPS = 1e-4
 _PROBES = np.concatenate([np.zeros((1, 4)), _EPS * np.eye(4)])
-_FRACS = np.array([1.0, 0.5, 0.25])
 _EYE4 = np.eye(4)
 
 
@@ -130,67 +235,63 @@ def solve_spine_natural(
     b = len(root_pos)
     rt = np.swapaxes(root_rot, -1, -2)
     head_rel = rt @ head_rot
+    head_rel_q = quat_from_matrix(head_rel)
     target = np.einsum("bij,bj->bi", rt, skullbase_target - root_pos) - model.vl5_offset
-    _, twist = swing_twist(head_rel, np.array([0.0, 1.0, 0.0]))
-    trunk_twist = p.trunk_twist_share * twist
-    tw_l = trunk_twist * p.lumbar_twist_share / N_LUMBAR
-    tw_t = trunk_twist * (1 - p.lumbar_twist_share) / N_THORACIC
+    twist = 2.0 * np.arctan2(head_rel_q[:, 2], head_rel_q[:, 0])  # the head's twist about +Y
+    twist = (twist + np.pi) % (2 * np.pi) - np.pi
+    trunk_twist = np.zeros((b, 6))
+    trunk_twist[:, 1] = twist * (p.trunk_twist_share * p.lumbar_twist_share / N_LUMBAR)
+    trunk_twist[:, 4] = twist * (p.trunk_twist_share * (1 - p.lumbar_twist_share) / N_THORACIC)
 
-    # unknowns: per-segment lumbar bend (x, z); thoracic = ratio * lumbar + its own (x, z)
-    ratio = p.thoracic_bend_ratio
-    iterations = p.iterations
+    def rotvecs(x: np.ndarray) -> np.ndarray:
+        """Per-segment lumbar and thoracic rotation vectors (..., B, 2, 3) for unknowns x (..., B, 4)."""
+        return (x @ model.bend_map + trunk_twist).reshape(x.shape[:-1] + (2, 3))
+
+    # unknowns: per-segment lumbar bend (x, z); thoracic = ratio * lumbar + its own (x, z);
+    # start: the even bend that turns the straight spine's chord onto the target
+    rest_chord = _trunk_points(model, np.zeros((b, 2, 3)), head_rel_q)[0]
+    axis = cross(rest_chord, target)
+    sin = norm(axis)[:, None] + 1e-300
+    start = axis * (np.arctan2(sin, np.sum(rest_chord * target, axis=-1, keepdims=True)) / sin)
     x = np.zeros((b, 4))
-    rest_chord, _ = _skull_base(model, _chain_rotations(model, np.zeros((b, 3)), np.zeros((b, 3))), head_rel)
-    start = rotvec_from_matrix(rotation_between(rest_chord, target)) / np.asarray(model.bend_gain)[..., None]
-    x[:, 0], x[:, 1] = start[:, 0], start[:, 2]
-
-    def rotvecs(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-segment lumbar and thoracic rotation vectors for unknowns x (..., B, 4)."""
-        lum = np.empty(x.shape[:-1] + (3,))
-        tho = np.empty(x.shape[:-1] + (3,))
-        lum[..., 0], lum[..., 1], lum[..., 2] = x[..., 0], tw_l, x[..., 1]
-        tho[..., 0], tho[..., 1], tho[..., 2] = ratio * x[..., 0] + x[..., 2], tw_t, ratio * x[..., 1] + x[..., 3]
-        return lum, tho
+    x[:, :2] = start[:, ::2] / np.asarray(model.bend_gain)[..., None]
 
     def residual(x: np.ndarray) -> np.ndarray:
         """Residuals (..., B, 5) for unknowns x (..., B, 4): many candidates in one call."""
-        lum, tho = rotvecs(x)
-        pos, _ = _skull_base(model, _chain_rotations(model, lum, tho), head_rel)
+        pos = _trunk_points(model, rotvecs(x), head_rel_q)[0]
         prior = p.prior_weight_m * x[..., 2:]  # keep the thoracic bend near its share
         return np.concatenate([pos - target, prior], axis=-1)
 
-    fracs = _FRACS[:, None, None]
-    cols = np.arange(b)
-    for _ in range(iterations):
-        r = residual(x[None] + _PROBES[:, None])  # (5, B, 5): base point and 4 finite differences
-        r0 = r[0]
-        jac = np.moveaxis((r[1:] - r0) / _EPS, 0, -1)  # (B, 5, 4)
+    # Each step costs one evaluation of five points: the new point and its four finite-
+    # difference probes, so an accepted step already has the next Jacobian. A step that
+    # does not lower the residual is refused and retried at a quarter of its length.
+    r = residual(x[None] + _PROBES[:, None])  # (5, B, 5)
+    scale = np.ones((b, 1))
+    for _ in range(p.iterations):
+        jac = np.moveaxis((r[1:] - r[0]) / _EPS, 0, -1)  # (B, 5, 4)
         jt = np.swapaxes(jac, 1, 2)
-        step = np.linalg.solve(jt @ jac + p.damping * _EYE4, -np.einsum("bij,bj->bi", jt, r0)[..., None])[..., 0]
-        # backtracking: the full, half or quarter step, whichever leaves the smallest residual
-        cands = x[None] + fracs * step[None]
-        cost = np.sum(residual(cands) ** 2, axis=-1)  # (3, B)
-        best = np.argmin(cost, axis=0)
-        improved = cost[best, cols] < np.sum(r0**2, axis=-1)
-        x = np.where(improved[:, None], cands[best, cols], x)
+        step = np.linalg.solve(jt @ jac + p.damping * _EYE4, -(jt @ r[0][..., None]))[..., 0]
+        x_new = x + scale * step
+        r_new = residual(x_new[None] + _PROBES[:, None])
+        improved = np.sum(r_new[0] ** 2, axis=-1) < np.sum(r[0] ** 2, axis=-1)
+        x = np.where(improved[:, None], x_new, x)
+        r = np.where(improved[None, :, None], r_new, r)
+        scale = np.where(improved[:, None], 1.0, 0.25 * scale)
 
-    lum, tho = rotvecs(x)
-    chain = _chain_rotations(model, lum, tho)
-    _, neck_rv = _skull_base(model, chain, head_rel)
+    trunk = rotvecs(x)
+    _, to_vt1, q_vt1, neck_rv = _trunk_points(model, trunk, head_rel_q)
     nl = N_LUMBAR
     nc = len(model.cervical_weights)
     rv = np.empty((b, 2 + nc + 1, 3))
-    rv[:, 0], rv[:, 1] = lum, tho
+    rv[:, :2] = trunk
     rv[:, 2:2 + nc] = neck_rv[:, None, :] * model.cervical_weights[:, None]
     rv[:, -1] = neck_rv * model.cervical_weights.sum()
     m = matrix_from_rotvec(rv)  # lumbar, thoracic, cervical joints, vc1 relative to vt1
     local_rot[:, model.lt_index[:nl]] = m[:, 0:1]
     local_rot[:, model.lt_index[nl:]] = m[:, 1:2]
     local_rot[:, model.cervical_index] = m[:, 2:2 + nc]
-    vt1_rel = chain[:, -1]
-    vc1_rel = vt1_rel @ m[:, -1]
-    local_rot[:, model.skullbase] = np.swapaxes(vc1_rel, -1, -2) @ head_rel
-    vt1_in_root = model.vl5_offset + np.einsum("...kij,...kj->...i", chain[:, :-1],
-                                               model.offsets[..., : N_LUMBAR + N_THORACIC - 1, :])
+    vt1_rel = matrix_from_quat(q_vt1)
+    local_rot[:, model.skullbase] = np.swapaxes(vt1_rel @ m[:, -1], -1, -2) @ head_rel
+    vt1_in_root = model.vl5_offset + to_vt1 - (vt1_rel @ model.vc7_offset[..., None])[..., 0]
     vt1_pos = root_pos + np.einsum("bij,bj->bi", root_rot, vt1_in_root)
     return root_rot @ vt1_rel, vt1_pos
