@@ -257,3 +257,33 @@ def test_left_and_right_are_mirror_images():
     local_r, *_ = solve("r", vt1 + g @ m, m @ hand @ m)
     for jl, jr in zip(ARMS["l"].joints[:4], ARMS["r"].joints[:4], strict=True):
         np.testing.assert_allclose(local_r[:, jr], m @ local_l[:, jl] @ m, atol=1e-9)
+
+
+def test_both_arms_in_one_call_equal_each_arm_alone_also_for_different_skeletons():
+    """solve_arms_natural (2B rows, each with its own geometry) gives every arm of every
+    avatar what solving that arm of that avatar alone gives (1e-9), for one skeleton and
+    for a batch of skeletons of different heights."""
+    from avatar_server.skeleton import BodyDimensions
+    from avatar_server.solvers.batch import SkeletonBatch
+    from avatar_server.solvers.natural_arms import arm_rows, solve_arms_natural
+
+    rng = np.random.default_rng(5)
+    skels = [build_skeleton(BodyDimensions(height=h)) for h in (1.52, 1.71, 1.93)]
+    b = len(skels)
+    vt1_rot = matrix_from_rotvec(rng.normal(size=(b, 3)) * 0.3)
+    vt1_pos = rng.normal(size=(b, 3)) * 0.1 + [0, 1.4, 0]
+    wrists = vt1_pos[:, None] + rng.normal(size=(b, 2, 3)) * 0.35
+    hands = matrix_from_rotvec(rng.normal(size=(b, 2, 3)))
+    p = NaturalArmParams()
+    for batch in (SkeletonBatch(skels), skels[1]):
+        alone = [skels[i] if batch is not skels[1] else skels[1] for i in range(b)]
+        local = np.broadcast_to(np.eye(3), (b, SKEL.n_joints, 3, 3)).copy()
+        reached = solve_arms_natural(arm_rows(batch, p, b), vt1_rot, vt1_pos, wrists, hands, local, p)
+        for i, skel in enumerate(alone):
+            for k, side in enumerate("lr"):
+                geom = ArmGeometry(skel, side)
+                one = np.broadcast_to(np.eye(3), (1, SKEL.n_joints, 3, 3)).copy()
+                r = solve_arm_natural(geom, vt1_rot[i:i + 1], vt1_pos[i:i + 1], wrists[i:i + 1, k],
+                                      hands[i:i + 1, k], one, p)
+                assert r[0] == reached[i, k]
+                np.testing.assert_allclose(local[i, geom.joints], one[0, geom.joints], atol=1e-9)

@@ -65,6 +65,17 @@ class ArmGeometry:
         return 1.0 if self.side == "l" else -1.0
 
     @cached_property
+    def mirror(self) -> np.ndarray:
+        """(3,) multiplier into "left space": identity for the left arm, x -> -x for the right."""
+        return np.array([self.outward, 1.0, 1.0])
+
+    @cached_property
+    def clavicle_offsets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rest offsets of the sternoclavicular (from vt1), acromioclavicular and shoulder joints."""
+        off = self.skeleton.offsets_m
+        return off[self.joints[0]], off[self.joints[1]], off[self.joints[2]]
+
+    @cached_property
     def paper_frame(self) -> np.ndarray:
         """Columns: the paper's shoulder axes x (forward), y (figure's right), z (down the
         limb) in our shoulder-parent frame."""
@@ -79,13 +90,9 @@ def shoulder_position(geom: ArmGeometry, vt1_rot: np.ndarray, vt1_pos: np.ndarra
     """World position (B, 3) of the shoulder joint and world rotation (B, 3, 3) of its
     parent (acromioclavicular), from vt1's world frame and optional sternoclavicular
     local rotations (B, 3, 3) (identity in the paper)."""
-    off = geom.skeleton.offsets_m
-    sc, ac, sh = geom.joints[:3]
-    p_sc = vt1_pos + np.einsum("bij,j->bi", vt1_rot, off[sc])
+    sc, ac, sh = (o[..., None] for o in geom.clavicle_offsets)  # (3,) or (B, 3) offsets
     r_sc = vt1_rot if clavicle_rot is None else vt1_rot @ clavicle_rot
-    p_ac = p_sc + np.einsum("bij,j->bi", r_sc, off[ac])
-    p_sh = p_ac + np.einsum("bij,j->bi", r_sc, off[sh])
-    return p_sh, r_sc
+    return vt1_pos + (vt1_rot @ sc)[..., 0] + (r_sc @ (ac + sh))[..., 0], r_sc
 
 
 def elevation_azimuth(geom: ArmGeometry, w: np.ndarray) -> np.ndarray:

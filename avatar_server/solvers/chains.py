@@ -12,8 +12,8 @@ def hinge_angle_for_reach(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Hinge angle about the joint's local +X that makes a two-bone chain span ``distance``.
 
-    upper: (3,) rest offset of the middle joint from the root joint (root frame).
-    lower: (3,) rest offset of the end joint from the middle joint (middle frame).
+    upper: (3,) or (B, 3) rest offset of the middle joint from the root joint (root frame).
+    lower: (3,) or (B, 3) rest offset of the end joint from the middle joint (middle frame).
     distance: (B,) wanted root-to-end distance, metres.
     sign: +1 when flexion is a positive rotation about +X (knee), -1 when negative (elbow).
 
@@ -23,11 +23,13 @@ def hinge_angle_for_reach(
     Returns (angle (B,) rad, reachable (B,) bool). Out of reach the chain is
     as straight (or as folded) as it gets: no NaN.
     """
-    ex, ey, ez = upper
-    fx, fy, fz = lower
+    upper = np.asarray(upper, dtype=float)
+    lower = np.asarray(lower, dtype=float)
+    ex, ey, ez = upper[..., 0], upper[..., 1], upper[..., 2]
+    fx, fy, fz = lower[..., 0], lower[..., 1], lower[..., 2]
     a_coef = ey * fy + ez * fz
     b_coef = sign * (ez * fy - ey * fz)
-    k = 0.5 * (np.asarray(distance) ** 2 - upper @ upper - lower @ lower) - ex * fx
+    k = 0.5 * (np.asarray(distance) ** 2 - np.sum(upper * upper, axis=-1) - np.sum(lower * lower, axis=-1)) - ex * fx
     r = np.hypot(a_coef, b_coef)
     phi0 = np.arctan2(b_coef, a_coef)
     c = k / r
@@ -52,8 +54,9 @@ def aim(
 
 
 def bone_end(upper: np.ndarray, lower: np.ndarray, angle: np.ndarray, sign: float) -> np.ndarray:
-    """(B, 3) end of the two-bone chain in the root joint's frame for a hinge angle."""
-    return upper + np.einsum("bij,j->bi", hinge(angle, sign), lower)
+    """(B, 3) end of the two-bone chain in the root joint's frame for a hinge angle
+    (bones (3,) or (B, 3) as in :func:`hinge_angle_for_reach`)."""
+    return upper + (hinge(angle, sign) @ np.asarray(lower, dtype=float)[..., None])[..., 0]
 
 
 def unit(v: np.ndarray) -> np.ndarray:

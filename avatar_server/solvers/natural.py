@@ -19,7 +19,7 @@ from .arms import ArmGeometry
 from .fingers import HandGeometry, solve_fingers
 from .inputs import HeldSamples, hold_invalid
 from .legs import LegGeometry
-from .natural_arms import NaturalArmParams, solve_arm_natural
+from .natural_arms import ArmRows, NaturalArmParams, arm_rows, solve_arms_natural
 from .natural_legs import NaturalLegParams, NaturalLegs
 from .natural_spine import NaturalSpineParams, SpineModel, solve_spine_natural
 from .pose import KneelStyle, Pose
@@ -61,6 +61,13 @@ class NaturalSolver:
         self.legs = NaturalLegs(LegGeometry(self.skeleton), self.leg_params)
         self._held = HeldSamples()
         self._context: np.ndarray | None = None
+        self._arm_rows: dict[int, ArmRows] = {}
+
+    def arm_rows(self, b: int) -> ArmRows:
+        """Both arms' rest geometry as 2B rows (built once per batch size)."""
+        if b not in self._arm_rows:
+            self._arm_rows[b] = arm_rows(self.skeleton, self.arm_params, b)
+        return self._arm_rows[b]
 
     def reset(self, n_avatars: int = 1) -> None:
         self.legs.reset(n_avatars)
@@ -94,9 +101,10 @@ class NaturalSolver:
         pose.local_rot[:, 0] = root_rot
         vt1_rot, vt1_pos = solve_spine_natural(self.spine, root_rot, pose.root_pos_m, seg_rot[:, Role.HEAD],
                                                seg_pos[:, Role.HEAD], pose.local_rot)
-        for k, (arm, role) in enumerate(zip(self.arms, (Role.LEFT_HAND, Role.RIGHT_HAND), strict=True)):
-            pose.reached[:, k] = solve_arm_natural(arm, vt1_rot, vt1_pos, seg_pos[:, role], seg_rot[:, role],
-                                                   pose.local_rot, self.arm_params)
+        hands = [Role.LEFT_HAND, Role.RIGHT_HAND]
+        pose.reached[:] = solve_arms_natural(self.arm_rows(len(frames)), vt1_rot, vt1_pos, seg_pos[:, hands],
+                                             seg_rot[:, hands], pose.local_rot, self.arm_params)
+        for k in range(2):
             solve_fingers(self.hands[k], frames.grip[:, k], pose.local_rot)
         return pose
 

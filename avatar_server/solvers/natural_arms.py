@@ -58,7 +58,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..transforms import axis_rotation, frame_from_axes, normalize
+from ..transforms import axis_rotation, frame_from_axes, norm, normalize
 from .arms import ELBOW_SIGN, ArmGeometry, shoulder_position
 from .chains import bone_end, hinge, hinge_angle_for_reach
 
@@ -103,7 +103,7 @@ def smoothstep(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
 
 
 def _mirror(geom: ArmGeometry) -> np.ndarray:
-    return np.ones(3) if geom.outward > 0 else MIRROR
+    return geom.mirror
 
 
 def arm_length(geom: ArmGeometry) -> float:
@@ -111,16 +111,64 @@ def arm_length(geom: ArmGeometry) -> float:
 
 
 def rest_shoulder_in_vt1(geom: ArmGeometry) -> np.ndarray:
-    off = geom.skeleton.offsets_m
-    sc, ac, sh = geom.joints[:3]
-    return off[sc] + off[ac] + off[sh]
+    return sum(geom.clavicle_offsets)
 
 
-def hand_features(geom: ArmGeometry, vt1_rot: np.ndarray, vt1_pos: np.ndarray, wrist_target: np.ndarray) -> np.ndarray:
+@dataclass(frozen=True)
+class ArmRows:
+    """Both arms of B avatars as 2B rows (left arms, then right arms) with each row's own
+    rest geometry, so one call solves every arm: the right arms run in left space like
+    the left ones. Built by :func:`arm_rows`; fields (2B, 3) unless noted."""
+
+    upper: np.ndarray
+    lower: np.ndarray
+    outward: np.ndarray  # (2B,) +1 left, -1 right
+    mirror: np.ndarray
+    clavicle_offsets: tuple[np.ndarray, np.ndarray, np.ndarray]
+    rest_shoulder: np.ndarray
+    length: np.ndarray  # (2B,) upper arm + forearm, m
+    torso: Torso  # points (2B, K, 3), semi-axes (2B,)
+    joints: np.ndarray  # (2, 5): each side's sternoclavicular .. radiocarpal
+
+
+def arm_rows(skeleton, params: NaturalArmParams, b: int) -> ArmRows:
+    """The rows for B avatars of one :class:`~avatar_server.skeleton.Skeleton` or of a
+    :class:`~avatar_server.solvers.batch.SkeletonBatch` of B skeletons."""
+    off = skeleton.offsets_m
+    joints = np.array([ArmGeometry(skeleton, side).joints for side in "lr"])
+
+    def rows(a: np.ndarray) -> np.ndarray:  # (2, ..., k) per side -> (2B, k)
+        a = np.broadcast_to(a[:, None] if a.ndim == 2 else a, (2, b) + a.shape[-1:])
+        return a.reshape((2 * b,) + a.shape[2:])
+
+    sc, ac, sh, el, wr = (off[..., joints[:, i], :] for i in range(5))  # (2, 3) or (B, 2, 3)
+    if off.ndim == 3:
+        sc, ac, sh, el, wr = (np.swapaxes(x, 0, 1) for x in (sc, ac, sh, el, wr))
+    outward = np.repeat([1.0, -1.0], b)
+    upper, lower = rows(el), rows(wr)
+    clav = (rows(sc), rows(ac), rows(sh))
+    torsos = [torso_shape(ArmGeometry(skeleton, side), params) for side in "lr"]
+    pts = np.stack([t.points for t in torsos])  # (2, K, 3) or (2, B, K, 3)
+    pts = np.broadcast_to(pts[:, None] if pts.ndim == 3 else pts, (2, b) + pts.shape[-2:]).reshape(2 * b, -1, 3)
+    half = [np.broadcast_to([t.half_width, t.half_depth], (b, 2)) if np.ndim(t.half_width) == 0
+            else np.stack([t.half_width, t.half_depth], axis=-1) for t in torsos]
+    half = np.concatenate(half)
+    return ArmRows(upper, lower, outward, np.stack([outward, np.ones(2 * b), np.ones(2 * b)], axis=-1), clav,
+                   clav[0] + clav[1] + clav[2],
+                   np.linalg.norm(upper, axis=-1) + np.linalg.norm(lower, axis=-1),
+                   Torso(pts, half[:, 0], half[:, 1]), joints)
+
+
+def hand_features(geom, vt1_rot: np.ndarray, vt1_pos: np.ndarray, wrist_target: np.ndarray) -> np.ndarray:
     """(B, 3) hand position from the rest shoulder, vt1 frame, left space, in arm lengths:
-    columns lateral (+out), height (+up), forward (+Z)."""
-    rel = np.einsum("bji,bj->bi", vt1_rot, wrist_target - vt1_pos) - rest_shoulder_in_vt1(geom)
-    return rel * _mirror(geom) / arm_length(geom)
+    columns lateral (+out), height (+up), forward (+Z). geom: an :class:`ArmGeometry` or
+    :class:`ArmRows`."""
+    if isinstance(geom, ArmRows):
+        rest, length = geom.rest_shoulder, geom.length[:, None]
+    else:
+        rest, length = rest_shoulder_in_vt1(geom), arm_length(geom)
+    rel = np.einsum("bji,bj->bi", vt1_rot, wrist_target - vt1_pos) - rest
+    return rel * geom.mirror / length
 
 
 def clavicle_rotation(geom: ArmGeometry, q: np.ndarray, p: NaturalArmParams) -> np.ndarray:
@@ -187,7 +235,8 @@ def elbow_direction(n: np.ndarray, q: np.ndarray, back_of_hand: np.ndarray, p: N
 
 @dataclass(frozen=True)
 class Torso:
-    """Elliptic capsule (left space, vt1 frame): polyline ``points`` (K, 3), semi-axes (m)."""
+    """Elliptic capsule (left space, vt1 frame): polyline ``points`` (K, 3), semi-axes (m);
+    or one capsule per row: points (N, K, 3), semi-axes (N,)."""
 
     points: np.ndarray
     half_width: float
@@ -198,30 +247,35 @@ def torso_shape(geom: ArmGeometry, p: NaturalArmParams) -> Torso:
     """The torso capsule from the skeleton's rest spine (vt1 .. vl5 and the hips)."""
     skel = geom.skeleton
     rest = skel.rest_positions_m
-    vt1 = rest[skel.index("vt1")]
-    half = abs(rest[geom.joints[2], 0] - vt1[0])  # half the shoulder width
+    vt1 = rest[..., skel.index("vt1"), :]
+    half = np.abs(rest[..., geom.joints[2], 0] - vt1[..., 0])  # half the shoulder width
     # the chest's centre line: the spine moved forward (the ribcage is in front of the
     # vertebral bodies), from mid-chest (below the neck) down to the lumbar spine
     names = ("vt4", "vt8", "vt12", "vl5")
-    pts = [rest[skel.index(nm)] - vt1 + np.array([0.0, 0.0, p.torso_forward * half]) for nm in names]
-    return Torso(np.array(pts), p.torso_half_width * half + p.torso_margin_m,
-                 p.torso_half_depth * half + p.torso_margin_m)
+    forward = np.zeros(np.shape(half) + (3,))
+    forward[..., 2] = p.torso_forward * half
+    pts = rest[..., skel.indices(*names), :] - vt1[..., None, :] + forward[..., None, :]
+    if np.ndim(half) == 0:
+        half = float(half)
+    return Torso(pts, p.torso_half_width * half + p.torso_margin_m, p.torso_half_depth * half + p.torso_margin_m)
 
 
 def torso_depth(torso: Torso, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Penetration (>0 inside, in units of the semi-axes) of points x (B, 3) into the
-    capsule, and the outward normal (B, 3) there."""
-    scale = np.array([1.0 / torso.half_width, 1.0 / torso.half_width, 1.0 / torso.half_depth])
-    a = torso.points[:-1]
-    ab = torso.points[1:] - a
-    rel = x[:, None, :] - a  # (B, S, 3)
-    t = np.clip(np.einsum("bsk,sk->bs", rel, ab) / np.einsum("sk,sk->s", ab, ab), 0.0, 1.0)
+    """Penetration (>0 inside, in units of the semi-axes) of points x (..., N, 3) into the
+    capsule (one for all, or row n's for x[..., n, :]), and the outward normal there."""
+    hw = np.asarray(torso.half_width, dtype=float)[..., None]
+    hd = np.asarray(torso.half_depth, dtype=float)[..., None]
+    scale = np.concatenate([1.0 / hw, 1.0 / hw, 1.0 / hd], axis=-1)[..., None, :]  # (1 | N, 1, 3)
+    a = torso.points[..., :-1, :]
+    ab = torso.points[..., 1:, :] - a
+    rel = x[..., None, :] - a  # (..., N, S, 3)
+    t = np.clip(np.sum(rel * ab, axis=-1) / np.sum(ab * ab, axis=-1), 0.0, 1.0)
     v = (rel - t[..., None] * ab) * scale
-    d2 = np.einsum("bsk,bsk->bs", v, v)
-    k = np.argmin(d2, axis=1)
-    rows = np.arange(len(x))
-    best = v[rows, k]
-    return 1.0 - np.sqrt(d2[rows, k]), normalize(best * scale)
+    d2 = np.sum(v * v, axis=-1)
+    k = np.argmin(d2, axis=-1)[..., None]
+    best = np.take_along_axis(v, k[..., None], axis=-2)[..., 0, :]
+    depth = 1.0 - np.sqrt(np.take_along_axis(d2, k, axis=-1)[..., 0])
+    return depth, normalize(best * scale[..., 0, :])
 
 
 def avoid_torso(torso: Torso, sh: np.ndarray, wrist: np.ndarray, n: np.ndarray, along: np.ndarray,
@@ -229,15 +283,14 @@ def avoid_torso(torso: Torso, sh: np.ndarray, wrist: np.ndarray, n: np.ndarray, 
     """Push the elbow direction e out of the torso capsule (all left space, vt1 frame).
     The push fades out as the arm straightens (radius -> 0), where turning the elbow
     about the axis no longer moves it: no fast upper-arm roll for nothing."""
-    b = len(e)
     fade = (radius / (radius + AVOID_RADIUS_M))[:, None]
     centre = sh + along[:, None] * n
     _, away = torso_depth(torso, centre)  # away from the torso, seen from the circle's centre
     for _ in range(steps):
         elbow = centre + radius[:, None] * e
-        depth, normal = torso_depth(torso, np.concatenate([elbow, 0.5 * (elbow + wrist)]))
-        push = np.maximum(depth, 0.0)[:, None] * (normal + np.concatenate([away, away]))
-        e = e + (AVOID_GAIN * fade) * (push[:b] + push[b:])
+        depth, normal = torso_depth(torso, np.stack([elbow, 0.5 * (elbow + wrist)]))  # (2, N)
+        push = np.maximum(depth, 0.0)[..., None] * (normal + away)
+        e = e + (AVOID_GAIN * fade) * (push[0] + push[1])
         e = normalize(e - np.sum(e * n, axis=-1, keepdims=True) * n)
     return e
 
@@ -255,38 +308,76 @@ def solve_arm_natural(
     one arm in ``local_rot`` (B, J, 3, 3). vt1_rot/vt1_pos: world frame of vt1 (where the
     clavicle hangs); wrist_target (B, 3) m and hand_rot (B, 3, 3): the hand segment's
     world frame from its sensor. Returns (B,) bool: wrist target reached."""
-    p = params
-    m = _mirror(geom)
-    q = hand_features(geom, vt1_rot, vt1_pos, wrist_target)
-    clav = clavicle_rotation(geom, q, p)
-    sh_pos, parent_rot = shoulder_position(geom, vt1_rot, vt1_pos, clav)
+    b = len(vt1_pos)
+    rows = arm_rows(geom.skeleton, params, b)
+    side = 0 if geom.outward > 0 else 1
+    sel = slice(side * b, (side + 1) * b)
+    one = ArmRows(rows.upper[sel], rows.lower[sel], rows.outward[sel], rows.mirror[sel],
+                  tuple(o[sel] for o in rows.clavicle_offsets), rows.rest_shoulder[sel], rows.length[sel],
+                  Torso(rows.torso.points[sel], rows.torso.half_width[sel], rows.torso.half_depth[sel]),
+                  rows.joints[side:side + 1])
+    rot, reached = _solve_rows(one, vt1_rot, vt1_pos, wrist_target, hand_rot, params)
+    local_rot[:, geom.joints[[0, 2, 3, 4]]] = rot
+    return reached
+
+
+def solve_arms_natural(
+    rows: ArmRows,
+    vt1_rot: np.ndarray,
+    vt1_pos: np.ndarray,
+    wrist_target: np.ndarray,
+    hand_rot: np.ndarray,
+    local_rot: np.ndarray,
+    params: NaturalArmParams = NaturalArmParams(),
+) -> np.ndarray:
+    """Both arms of B avatars in one call: wrist_target (B, 2, 3) m and hand_rot
+    (B, 2, 3, 3), left then right, otherwise as :func:`solve_arm_natural`. Returns (B, 2)
+    bool: each wrist target reached."""
+    b = len(vt1_pos)
+    two = np.concatenate
+    rot, reached = _solve_rows(rows, two([vt1_rot, vt1_rot]), two([vt1_pos, vt1_pos]),
+                               two([wrist_target[:, 0], wrist_target[:, 1]]),
+                               two([hand_rot[:, 0], hand_rot[:, 1]]), params)
+    rot = rot.reshape(2, b, 4, 3, 3)
+    for k in range(2):
+        local_rot[:, rows.joints[k, [0, 2, 3, 4]]] = rot[k]
+    return reached.reshape(2, b).T
+
+
+def _solve_rows(rows: ArmRows, vt1_rot: np.ndarray, vt1_pos: np.ndarray, wrist_target: np.ndarray,
+                hand_rot: np.ndarray, p: NaturalArmParams) -> tuple[np.ndarray, np.ndarray]:
+    """The arm rules for N rows: (N, 4, 3, 3) sternoclavicular, shoulder, elbow and wrist
+    local rotations, and (N,) bool wrist target reached."""
+    m = rows.mirror
+    q = hand_features(rows, vt1_rot, vt1_pos, wrist_target)
+    clav = clavicle_rotation(rows, q, p)
+    sh_pos, parent_rot = shoulder_position(rows, vt1_rot, vt1_pos, clav)
     # the arm in left space, vt1 frame
     sh = np.einsum("bji,bj->bi", vt1_rot, sh_pos - vt1_pos) * m
     wr = np.einsum("bji,bj->bi", vt1_rot, wrist_target - vt1_pos) * m
     w = wr - sh
-    dist = np.linalg.norm(w, axis=-1)
+    dist = norm(w)
     n = np.where(dist[:, None] > 1e-9, w / np.maximum(dist, 1e-12)[:, None], np.array([0.0, -1.0, 0.0]))
-    flex, reached = hinge_angle_for_reach(geom.upper, geom.lower, dist, ELBOW_SIGN)
-    w0 = bone_end(geom.upper, geom.lower, flex, ELBOW_SIGN)
-    d0 = np.linalg.norm(w0, axis=-1)
-    along = (w0 @ geom.upper) / d0
-    radius = np.sqrt(np.maximum(geom.upper @ geom.upper - along**2, 0.0))
-    back = np.einsum("bji,bj->bi", vt1_rot, hand_rot[:, :, 0]) * geom.outward * m
+    flex, reached = hinge_angle_for_reach(rows.upper, rows.lower, dist, ELBOW_SIGN)
+    w0 = bone_end(rows.upper, rows.lower, flex, ELBOW_SIGN)
+    d0 = norm(w0)
+    along = np.sum(w0 * rows.upper, axis=-1) / d0
+    radius = np.sqrt(np.maximum(np.sum(rows.upper * rows.upper, axis=-1) - along**2, 0.0))
+    outward = rows.outward[:, None]
+    back = np.einsum("bji,bj->bi", vt1_rot, hand_rot[:, :, 0]) * outward * m
     e = elbow_direction(n, q, back, p)
     if p.avoid_steps:
-        e = avoid_torso(torso_shape(geom, p), sh, np.where(reached[:, None], wr, sh + n * d0[:, None]),
+        e = avoid_torso(rows.torso, sh, np.where(reached[:, None], wr, sh + n * d0[:, None]),
                         n, along, radius, e, p.avoid_steps)
     # back to the real side; then into the shoulder's parent (acromioclavicular) frame
     n_p = np.einsum("bji,bj->bi", clav, n * m)
-    b_p = np.einsum("bji,bj->bi", clav, cross(n, e) * geom.outward * m)
+    b_p = np.einsum("bji,bj->bi", clav, cross(n, e) * outward * m)
     x_axis = np.array([1.0, 0.0, 0.0])
     bent = frame_from_axes(np.broadcast_to(x_axis, w0.shape), w0)  # the bent arm's hinge and axis
-    shoulder_local = frame_from_axes(b_p, n_p) @ np.swapaxes(bent, -1, -2)
-    elbow_local = hinge(flex, ELBOW_SIGN)
-    sc, _, shj, el, wj = geom.joints
-    local_rot[:, sc] = clav
-    local_rot[:, shj] = shoulder_local
-    local_rot[:, el] = elbow_local
-    forearm_world = parent_rot @ shoulder_local @ elbow_local
-    local_rot[:, wj] = np.swapaxes(forearm_world, -1, -2) @ hand_rot
-    return reached
+    out = np.empty((len(w), 4, 3, 3))
+    out[:, 0] = clav
+    out[:, 1] = frame_from_axes(b_p, n_p) @ np.swapaxes(bent, -1, -2)
+    out[:, 2] = hinge(flex, ELBOW_SIGN)
+    forearm_world = parent_rot @ out[:, 1] @ out[:, 2]
+    out[:, 3] = np.swapaxes(forearm_world, -1, -2) @ hand_rot
+    return out, reached
