@@ -47,7 +47,8 @@ def _solved(name: str):
 
 
 def replay(skel, pose, t_s, order=None):
-    """Stream a solved sequence as one client sees it: (max error m, key sizes, delta sizes, encoder)."""
+    """Stream a solved sequence as one client sees it: (max error m, key sizes, delta sizes, encoder,
+    decoder, the last section)."""
     order = np.arange(len(pose)) if order is None else order
     lq = pose.local_quat()
     enc = StreamEncoder(skel, 7)
@@ -66,7 +67,7 @@ def replay(skel, pose, t_s, order=None):
         roots.append(st.root_pos_m)
     _, want = forward_kinematics(skel, lq[order], pose.root_pos_m[order])
     _, got = forward_kinematics(skel, np.array(quats), np.array(roots))
-    return float(np.linalg.norm(got - want, axis=-1).max()), keys, deltas, enc, dec
+    return float(np.linalg.norm(got - want, axis=-1).max()), keys, deltas, enc, dec, sec
 
 
 CASES = ["cmu_75_17_sit.avrec", "cmu_139_16_get_up.avrec", *DEV_CLIPS]
@@ -86,7 +87,7 @@ def solved():
 @pytest.mark.parametrize("name", CASES)
 def test_every_decoded_joint_is_within_1_mm_and_frames_fit_the_budget(solved, name):
     skel, pose, t_s = solved(name)
-    err, keys, deltas, enc, _ = replay(skel, pose, t_s)
+    err, keys, deltas, enc, _, _ = replay(skel, pose, t_s)
     assert enc.error_bound_m <= 1e-3 + 1e-12
     assert err <= enc.error_bound_m, f"{name}: {err * 1e3:.3f} mm"
     assert max(keys) <= 600
@@ -96,14 +97,13 @@ def test_every_decoded_joint_is_within_1_mm_and_frames_fit_the_budget(solved, na
 def test_a_long_replay_does_not_drift_and_deltas_equal_keyframes(solved):
     skel, pose, t_s = solved("cmu_131_01_walk_kneel.avrec")  # 994 frames at 120 Hz
     order = np.concatenate([np.arange(len(pose)), np.arange(len(pose))[::-1]])  # there and back
-    err, keys, deltas, enc, dec = replay(skel, pose, np.concatenate([t_s, t_s + t_s[-1]]), order)
+    err, keys, deltas, enc, dec, last = replay(skel, pose, np.concatenate([t_s, t_s + t_s[-1]]), order)
     assert err <= 1e-3
     assert np.mean(deltas) <= 300
     # the last frame as a keyframe gives the very state the delta chain built
     fresh = ClientDecoder()
     fresh.decode(encode_hello(Hello("t", 0.0, (AvatarInfo.from_skeleton(7, "a", skel),))))
-    last = enc._history[enc.last_frame]
-    key = enc._key_bytes(last)
-    got = fresh.decode(assemble_frame_message(0, 0.0, [key])).avatars[0]
+    assert last.frame == enc.last_frame
+    got = fresh.decode(assemble_frame_message(0, 0.0, [last.key])).avatars[0]
     frame, _, quat = dec.state(7)
     assert frame == got.frame and np.array_equal(quat, got.local_quat)

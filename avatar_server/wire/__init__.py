@@ -7,9 +7,11 @@ is an :class:`ErrorCode` to send back with :func:`error_for`.
 
 Server side (the daemon)::
 
-    enc = StreamEncoder(skeleton, avatar_id)          # one per avatar; reset() or a new one on skeleton change
-    sec = enc.encode(AvatarFrame.from_pose(pose, i, t_sensor_s, t_solve_s,
-                                           sensor_valid, sensor_age_ms))
+    enc = BatchEncoder(skeleton.parents)               # all avatars of one joint tree
+    enc.add(avatar_id, skeleton)                       # a stream per avatar; reset(id), remove(id)
+    secs = enc.encode(ids, local_quat, root_pos_m, t_sensor_s, t_solve_s, posture, kneel_style,
+                      sensor_valid, sensor_age_ms)     # (B, ...) arrays: one Section per avatar, one call
+    # or one avatar alone: StreamEncoder(skeleton, avatar_id).encode(AvatarFrame.from_pose(pose, i, ...))
     # once per tick, for all clients: sec.key (keyframe bytes), sec.delta (vs frame-1, or None)
     data = sec.bytes_for(client_last_frame)           # None -> key; frame-1 -> delta;
                                                       # older -> cached delta from it, or key
@@ -28,13 +30,13 @@ Client side::
     encode_client_message(Subscribe(avatars=None, rate_hz=None))
 
 Modules: :mod:`.quantize` (the lattice, bit packing), :mod:`.messages` (the
-values), :mod:`.codec` (bytes), :mod:`.twin` (JSON twins of the golden vectors).
+values), :mod:`.codec` (bytes), :mod:`.encoder` (the frame encoder, all avatars of a
+tick at once), :mod:`.reference` (the original one-avatar encoder it matches byte for
+byte), :mod:`.twin` (JSON twins of the golden vectors).
 """
 
 from .codec import (
     ClientDecoder,
-    Section,
-    StreamEncoder,
     assemble_frame_message,
     encode_client_message,
     encode_error,
@@ -43,6 +45,7 @@ from .codec import (
     error_for,
     parse_client_message,
 )
+from .encoder import AvatarStream, BatchEncoder, Section, StreamEncoder
 from .messages import (
     PROTOCOL_VERSION,
     AvatarFrame,
@@ -63,7 +66,8 @@ from .messages import (
 from .quantize import Quantization
 
 __all__ = [
-    "PROTOCOL_VERSION", "AvatarFrame", "AvatarInfo", "AvatarState", "Calibrate", "ClientDecoder", "Context",
+    "PROTOCOL_VERSION", "AvatarFrame", "AvatarInfo", "AvatarState", "AvatarStream", "BatchEncoder", "Calibrate",
+    "ClientDecoder", "Context",
     "Error", "ErrorCode", "Event", "EventKind", "FrameMessage", "Hello", "MsgType", "Quantization", "Section",
     "SetRate", "StreamEncoder", "Subscribe", "assemble_frame_message", "encode_client_message", "encode_error",
     "encode_event", "encode_hello", "error_for", "parse_client_message",

@@ -234,3 +234,75 @@ def signed_width(*values: int) -> int:
 def key_blob_bytes(n_joints: int, q_: Quantization) -> int:
     """Length of a keyframe's joint blob: ceil(J * (2 + 3 * rot_bits) / 8)."""
     return (n_joints * (2 + 3 * q_.rot_bits) + 7) // 8
+
+
+# --- the same, vectorized (the batch encoder's hot path; bit for bit the scalar versions) ------
+
+_OTHERS = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
+"""For a lattice index k, the other three component indices in increasing order."""
+
+QMUL_INDEX = np.array([[0, 1, 2, 3], [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])
+QMUL_SIGN = np.array([[1, 1, 1, 1], [1, -1, -1, 1], [1, 1, -1, -1], [1, -1, 1, -1]], dtype=float)
+"""conj(a) * b = sum over t of a[t] * QMUL_SIGN[o, t] * b[QMUL_INDEX[o, t]] for output component o,
+the terms added in t order: the scalar formula's own order of operations, so the results are identical."""
+
+
+def snap_rows(q: np.ndarray, prev_index: np.ndarray, step: float, vm: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`snap` of each row: (m, 4) quaternions (w, x, y, z) and (m,) previous indices (-1: none)
+    -> ((m, 4) int64 lattice points (k, v0, v1, v2), (m, 4) their unit quaternions), bit for bit."""
+    m = len(q)
+    ar = np.arange(m)
+    a = np.abs(q)
+    k_max = a.argmax(axis=1)  # the first largest, as list.index(max(...))
+    pk = np.maximum(prev_index, 0)
+    a_pk = a[ar, pk]
+    a[ar, pk] = -1.0
+    others_max = np.maximum(np.maximum(a[:, 0], a[:, 1]), np.maximum(a[:, 2], a[:, 3]))
+    keep = (prev_index >= 0) & (a_pk >= 0.5) & (others_max <= INV_SQRT2)
+    k = np.where(keep, prev_index, k_max)
+    others = _OTHERS[k]
+    inv = np.where(q[ar, k] < 0, -1.0 / step, 1.0 / step)
+    v = np.rint(q[ar[:, None], others] * inv[:, None])  # round half to even, like round()
+    np.maximum(v, -vm, out=v)
+    np.minimum(v, vm, out=v)
+    c = v * step
+    c2 = c * c  # the sums below in component order, as the scalar code adds them
+    out = np.empty((m, 4))
+    out[ar[:, None], others] = c
+    out[ar, k] = np.sqrt(np.maximum(0.0, 1.0 - (c2[:, 0] + c2[:, 1] + c2[:, 2])))
+    o2 = out * out
+    out /= np.sqrt(o2[:, 0] + o2[:, 1] + o2[:, 2] + o2[:, 3])[:, None]
+    points = np.empty((m, 4), dtype=np.int64)
+    points[:, 0] = k
+    points[:, 1:] = v
+    return points, out
+
+
+def pack_rows(values: np.ndarray, widths: np.ndarray) -> tuple[bytes, np.ndarray, np.ndarray]:
+    """Pack each row of unsigned fields (R, F) (the low ``widths`` bits of ``values``, 0..64 bits;
+    width 0 = no field) MSB first and pad it with zero bits to a byte, all rows at once.
+
+    Returns (buffer, start, length): row i's bytes are ``buffer[start[i]:start[i] + length[i]]``,
+    what :class:`BitWriter` gives for that row.
+    """
+    widths = np.asarray(widths, dtype=np.int64)
+    n_bits = widths.sum(axis=1)
+    length = (n_bits + 7) >> 3
+    words = (length + 7) >> 3
+    first_word = np.cumsum(words) - words
+    offset = np.cumsum(widths, axis=1) - widths + (first_word << 6)[:, None]
+    used = widths > 0
+    w = widths[used]
+    o = offset[used]
+    v = np.asarray(values, dtype=np.int64)[used].astype(np.uint64)
+    v &= (np.uint64(1) << w.astype(np.uint64)) - np.uint64(1)
+    word = o >> 6
+    end = (o & 63) + w  # where the field ends inside its first word, bits; > 64: it runs into the next
+    spill = end > 64
+    head = (v >> np.maximum(end - 64, 0).astype(np.uint64)) << np.maximum(64 - end, 0).astype(np.uint64)
+    out = np.zeros(int(words.sum()), dtype=np.uint64)
+    if len(word):
+        starts = np.flatnonzero(np.diff(word, prepend=-1))
+        out[word[starts]] = np.bitwise_or.reduceat(head, starts)
+        out[word[spill] + 1] |= v[spill] << (128 - end[spill]).astype(np.uint64)
+    return out.astype(">u8").tobytes(), first_word << 3, length
