@@ -2,8 +2,9 @@
 
 Each tick (docs/config.md, [tick]): copy the newest sample of every sensor
 (:meth:`Scene.snapshot`, on the event loop's thread), solve every group in one batched
-call and encode every avatar's pose once (on one worker thread, so sockets keep being
-served while numpy runs), then give the :class:`Tick` to the broadcaster. With policy
+call and encode every avatar's pose once, all avatars in one encoder call (on one worker
+thread, so sockets keep being served while numpy runs), then give the :class:`Tick` to
+the broadcaster. With policy
 "input" a tick starts as soon as new samples arrived, at most ``rate_hz`` times a
 second; with "fixed" it runs on a ``rate_hz`` clock. A tick that cannot start on time
 because the previous solve overran is skipped, never queued.
@@ -21,9 +22,9 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
-from ..wire import StreamEncoder
+from ..wire import AvatarStream
 from .broadcast import AvatarFrame, Broadcaster, Tick
-from .codec import encode_solved, new_encoder
+from .codec import TickEncoder
 from .config import TickConfig
 from .metrics import Metrics
 from .scene import Avatar, GroupInput, Scene, SolvedAvatar
@@ -39,13 +40,18 @@ class SolveLoop:
     def __init__(self, scene: Scene, broadcaster: Broadcaster, metrics: Metrics, tick: TickConfig, *,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.scene, self.broadcaster, self.metrics, self.cfg, self.clock = scene, broadcaster, metrics, tick, clock
-        self.encoders: dict[int, StreamEncoder] = {}
+        self.codec = TickEncoder()
         self.seq = 0
         self.observers: list[TickObserver] = []
         self._input = asyncio.Event()
         self._solving = False
         self._pending: list[tuple[Callable[[], Any], asyncio.Future]] = []
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="solve")
+
+    @property
+    def encoders(self) -> dict[int, AvatarStream]:
+        """avatar id -> its wire stream (error bound, last frame)."""
+        return self.codec.streams
 
     # --- inputs and control ---------------------------------------------------------------
 
@@ -56,11 +62,11 @@ class SolveLoop:
     def new_stream(self, avatar: Avatar) -> None:
         """Give an avatar a fresh encoder (it joined, or its skeleton changed): clients
         get a keyframe of it next. Call between solves (inside :meth:`control`)."""
-        self.encoders[avatar.id] = new_encoder(avatar, self.encoders.get(avatar.id))
+        self.codec.new_stream(avatar)
         self.broadcaster.forget_avatar(avatar.id)
 
     def drop_stream(self, avatar_id: int) -> None:
-        self.encoders.pop(avatar_id, None)
+        self.codec.drop(avatar_id)
 
     async def control(self, action: Callable[[], Any]) -> Any:
         """Run action on the loop's thread while no solve is in flight; its result or exception."""
@@ -83,11 +89,10 @@ class SolveLoop:
     # --- ticking ----------------------------------------------------------------------------
 
     def _solve_and_encode(self, inputs: list[GroupInput]) -> tuple[list[SolvedAvatar], list[AvatarFrame]]:
-        """The worker thread's part: solve every group, encode every avatar once."""
+        """The worker thread's part: solve every group, encode every avatar once (one call)."""
         solved = Scene.solve(inputs)
-        t_solve = self.clock()
-        frames = [AvatarFrame(encode_solved(self.encoders[s.avatar.id], s, t_solve), s.t_sample_s) for s in solved]
-        return solved, frames
+        sections = self.codec.encode(solved, self.clock())
+        return solved, [AvatarFrame(sec, s.t_sample_s) for sec, s in zip(sections, solved, strict=True)]
 
     async def tick_once(self) -> Tick | None:
         """Snapshot, solve, encode, publish; None when no group had fresh input."""
@@ -96,7 +101,7 @@ class SolveLoop:
             return None
         for gi in inputs:
             for a in gi.members:
-                if a.id not in self.encoders:
+                if a.id not in self.codec:
                     self.new_stream(a)
         t0 = time.perf_counter()
         self._solving = True
