@@ -32,10 +32,6 @@ DEFAULT_MAX_ERROR_M = 1e-3
 DEFAULT_HISTORY = 32
 """Frames an avatar's stream remembers, so a client that missed frames can get a delta from its last one."""
 
-FEW_AVATARS = 2
-"""Below this many avatars in one call everything runs in plain Python, one avatar at a time
-(numpy's per-call cost is larger than the work of one avatar)."""
-
 WALK_MIN_AVATARS = 16
 """From this many avatars in one call the lattice walk runs on arrays, one tree level at a time;
 below it one avatar at a time in plain floats (the packing is on arrays either way)."""
@@ -509,11 +505,10 @@ class BatchEncoder:
             raise ValueError(f"avatar {missing[0]} has no stream in this encoder")
         streams = [self._streams[a] for a in ids]
         lq = self._local_quats(ids, local_quat)
-        if nb < FEW_AVATARS:
-            return [self._encode_one(st, lq[i], *args) for i, (st, *args) in enumerate(zip(
-                streams, _rows(root_pos_m, nb, 3), _rows(t_sensor_s, nb), _rows(t_solve_s, nb), _rows(posture, nb),
-                _rows(kneel_style, nb), _rows(sensor_valid, nb, N_SENSORS), _rows(sensor_age_ms, nb, N_SENSORS),
-                strict=True))]
+        if nb == 1:  # all in plain Python: numpy's per-call cost is larger than one avatar's work
+            return [self._encode_one(streams[0], lq[0], *(r[0] for r in (
+                _rows(root_pos_m, 1, 3), _rows(t_sensor_s, 1), _rows(t_solve_s, 1), _rows(posture, 1),
+                _rows(kneel_style, 1), _rows(sensor_valid, 1, N_SENSORS), _rows(sensor_age_ms, 1, N_SENSORS))))]
         rows = [s._row for s in streams]
         root, t_sensor, solve_us, flags, ages = self._headers(ids, root_pos_m, t_sensor_s, t_solve_s, posture,
                                                               kneel_style, sensor_valid, sensor_age_ms)
