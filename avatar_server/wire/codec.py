@@ -50,7 +50,6 @@ from .messages import (
     Subscribe,
 )
 from .quantize import (
-    BitReader,
     BitWriter,
     Quantization,
     check_points,
@@ -409,11 +408,14 @@ def parse_client_message(data: bytes, token: str | None = None,
 
 
 class _AvatarTrack:
-    __slots__ = ("frame", "lattice", "points", "root")
+    """One avatar's decoded state: frame, lattice points (as a list and (J, 4) ints), their unit
+    quaternions (J, 4), root integers."""
 
-    def __init__(self, frame: int, points: list, root: tuple[int, int, int]):
-        self.frame, self.points, self.root = frame, points, root
-        self.lattice = np.array(points, dtype=np.int64)
+    __slots__ = ("frame", "lattice", "points", "quats", "root")
+
+    def __init__(self, frame: int, points: list, root: tuple[int, int, int], lattice: np.ndarray,
+                 quats: np.ndarray):
+        self.frame, self.points, self.root, self.lattice, self.quats = frame, points, root, lattice, quats
 
 
 def _parse_info(v: Any, where: str) -> AvatarInfo:
@@ -464,7 +466,7 @@ class ClientDecoder:
         if t is None or self.hello is None:
             return None
         q_ = self.hello.quantization
-        return t.frame, np.array(t.root, dtype=float) * q_.root_step_m, quat_from_lattice(t.lattice, q_)
+        return t.frame, np.array(t.root, dtype=float) * q_.root_step_m, t.quats.copy()
 
     def decode(self, message: bytes) -> ServerMessage:
         typ, obj = _split(_unpack(message, "server message"), "server message")
@@ -596,17 +598,21 @@ class ClientDecoder:
         q_ = self.hello.quantization
         n = info.n_joints
         if back == 0:
-            points = self._key_points(blob, n, q_, where)
-            changed = tuple(range(n))
-            root = root_w
+            lattice = self._key_points(blob, n, q_, where)
+            check_points(lattice, q_, where)
+            points, changed, root = lattice.tolist(), tuple(range(n)), root_w
+            quats = quat_from_lattice(lattice, q_)
         else:
             base = self._tracks.get(aid)
             if base is None or base.frame != frame - back:
                 return aid
-            points, changed = self._apply_delta(blob, base.points, q_, where)
+            points, changed, rows = self._apply_delta(blob, base.points, q_, where)
             root = (base.root[0] + root_w[0], base.root[1] + root_w[1], base.root[2] + root_w[2])
-        track = _AvatarTrack(frame, points, root)
-        check_points(track.lattice, q_, where)
+            lattice, quats = base.lattice.copy(), base.quats.copy()
+            if changed:  # an unchanged point keeps its quaternion: the same integers give the same floats
+                lattice[list(changed)] = rows
+                quats[list(changed)] = quat_from_lattice(lattice[list(changed)], q_)
+        track = _AvatarTrack(frame, points, root, lattice, quats)
         state = AvatarState(
             avatar_id=aid, frame=frame, back=back, t_sensor_s=t_sensor, solve_us=solve_us,
             posture=flags & 3, kneel_style=(flags >> 2) & 1,
@@ -614,11 +620,11 @@ class ClientDecoder:
             sensor_age_ms=tuple(ages), root_wire=root_w, joints_blob=blob,
             root_lattice=np.array(root, dtype=np.int64), lattice=track.lattice,
             root_pos_m=np.array(root, dtype=float) * q_.root_step_m,
-            local_quat=quat_from_lattice(track.lattice, q_), changed=changed)
+            local_quat=quats.copy(), changed=changed)
         return state, track
 
     @staticmethod
-    def _key_points(blob: bytes, n: int, q_: Quantization, where: str) -> list:
+    def _key_points(blob: bytes, n: int, q_: Quantization, where: str) -> np.ndarray:
         if len(blob) != key_blob_bytes(n, q_):
             raise ProtocolError(ErrorCode.MALFORMED, f"{where}: a keyframe blob for {n} joints is "
                                 f"{key_blob_bytes(n, q_)} bytes, not {len(blob)}")
@@ -626,24 +632,48 @@ class ClientDecoder:
         bits = np.unpackbits(np.frombuffer(blob, dtype=np.uint8))[: n * (2 + 3 * b)].reshape(n, 2 + 3 * b)
         k = bits[:, 0].astype(np.int64) * 2 + bits[:, 1]
         v = bits[:, 2:].reshape(n, 3, b).astype(np.int64) @ (1 << np.arange(b - 1, -1, -1, dtype=np.int64))
-        return np.column_stack([k, v - q_.v_max]).tolist()
+        return np.column_stack([k, v - q_.v_max])
 
     @staticmethod
-    def _apply_delta(blob: bytes, base: list, q_: Quantization, where: str) -> tuple[list, tuple[int, ...]]:
+    def _apply_delta(blob: bytes, base: list, q_: Quantization, where: str) -> tuple[list, tuple[int, ...], list]:
+        """(points, changed joints, their new points) of a delta blob (SPEC 6.3) on ``base``;
+        the bit fields are read straight off one big integer."""
         n = len(base)
-        br = BitReader(blob, where)
-        mask = br.read(n)
+        acc, left = int.from_bytes(blob, "big"), 8 * len(blob)
+        if n > left:
+            raise ProtocolError(ErrorCode.MALFORMED, f"{where}: the bit stream ends early")
+        left -= n
+        mask = acc >> left
         b, vm = q_.rot_bits, q_.v_max
+        kw, vmask = 2 + 3 * b, (1 << b) - 1
         points = list(base)
-        changed = tuple(j for j in range(n) if mask >> (n - 1 - j) & 1)
+        changed = tuple(j for j, c in enumerate(format(mask, f"0{n}b")) if c == "1")
+        rows = []
         for j in changed:
-            code = br.read(4)
+            if left < 4:
+                raise ProtocolError(ErrorCode.MALFORMED, f"{where}: the bit stream ends early")
+            left -= 4
+            code = (acc >> left) & 15
             if code == ABSOLUTE_CODE:
-                points[j] = (br.read(2), br.read(b) - vm, br.read(b) - vm, br.read(b) - vm)
+                if left < kw:
+                    raise ProtocolError(ErrorCode.MALFORMED, f"{where}: the bit stream ends early")
+                left -= kw
+                f = acc >> left
+                p = ((f >> 3 * b) & 3, ((f >> 2 * b) & vmask) - vm, ((f >> b) & vmask) - vm, (f & vmask) - vm)
             else:
                 w = code + 1
+                if left < 3 * w:
+                    raise ProtocolError(ErrorCode.MALFORMED, f"{where}: the bit stream ends early")
+                left -= 3 * w
+                f, m, top = acc >> left, (1 << w) - 1, w - 1
+                d0, d1, d2 = (f >> 2 * w) & m, (f >> w) & m, f & m
                 k, a, c, d = base[j]
-                points[j] = (k, a + br.read_signed(w), c + br.read_signed(w), d + br.read_signed(w))
-        if br.bits_left >= 8:
-            raise ProtocolError(ErrorCode.MALFORMED, f"{where}: {br.bits_left // 8} stray bytes after the delta")
-        return points, changed
+                p = (k, a + d0 - ((d0 >> top) << w), c + d1 - ((d1 >> top) << w), d + d2 - ((d2 >> top) << w))
+            points[j] = p
+            rows.append(p)
+        if left >= 8:
+            raise ProtocolError(ErrorCode.MALFORMED, f"{where}: {left // 8} stray bytes after the delta")
+        if rows and max(max(abs(p[1]), abs(p[2]), abs(p[3])) for p in rows) > vm:
+            raise ProtocolError(ErrorCode.MALFORMED,
+                                f"{where}: a joint rotation is off the lattice (index or component out of range)")
+        return points, changed, rows

@@ -135,10 +135,13 @@ def quat_from_lattice(points: np.ndarray, q_: Quantization) -> np.ndarray:
     k = points[..., 0]
     small = points[..., 1:].astype(float) * q_.step
     big = np.sqrt(np.maximum(0.0, 1.0 - (small[..., 0] ** 2 + small[..., 1] ** 2 + small[..., 2] ** 2)))
-    out = np.empty(points.shape[:-1] + (4,))
-    for i in range(4):  # slot i: the big one if k == i, else small[i - 1] after k, small[i] before it
-        out[..., i] = np.where(k == i, big, np.where(k < i, small[..., max(i - 1, 0)], small[..., min(i, 2)]))
+    # slot i: the big one if k == i, else small[i - 1] after k, small[i] before it
+    out = np.take_along_axis(np.concatenate([small, big[..., None]], axis=-1), _INSERT[k], axis=-1)
     return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+_INSERT = np.array([[3, 0, 1, 2], [0, 3, 1, 2], [0, 1, 3, 2], [0, 1, 2, 3]])
+"""For index k, where each quaternion slot comes from in (small0, small1, small2, big)."""
 
 
 def check_points(points: np.ndarray, q_: Quantization, what: str) -> None:
