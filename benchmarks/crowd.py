@@ -4,8 +4,8 @@
 
 The actors replay the bundled 120 Hz walk-and-kneel recording (``avatar_server.offline``)
 at different offsets, so they share a skeleton and are solved in one batched
-``NaturalSolver.solve`` call per tick; every avatar frame is then encoded by its own
-``StreamEncoder`` (keyframe and delta, as the daemon does). Prints per crowd size the
+``NaturalSolver.solve`` call per tick; all avatars of the tick are then encoded in one
+``BatchEncoder.encode`` call (keyframe and delta each, as the daemon does). Prints per crowd size the
 solve and encode cost per avatar frame, avatar frames per second (solve + encode, one
 core), the ratio against B = 1 measured in the same run, and checks that the batched
 results equal solving each of a few actors alone (1e-9) over the ticks run.
@@ -27,7 +27,7 @@ from avatar_server.offline import bundled_recordings_dir, solver_inputs  # noqa:
 from avatar_server.recording.format import read_recording  # noqa: E402
 from avatar_server.sensors import SensorFrames  # noqa: E402
 from avatar_server.solvers.natural import NaturalSolver  # noqa: E402
-from avatar_server.wire import AvatarFrame, StreamEncoder  # noqa: E402
+from avatar_server.wire import BatchEncoder  # noqa: E402
 
 RECORDING = "cmu_131_01_walk_kneel.avrec"
 
@@ -44,7 +44,9 @@ def crowd(b: int, seconds: float, check: int) -> dict:
     n = len(frames)
     starts = np.array([(37 * k) % n for k in range(b)])
     solver = NaturalSolver(skel, mounts, rec.header.floor_y_m)
-    encoders = [StreamEncoder(skel, k) for k in range(b)]
+    encoder = BatchEncoder(skel.parents)
+    for k in range(b):
+        encoder.add(k, skel)
     t_solve = t_enc = 0.0
     ticks = 0
     kept = []
@@ -54,9 +56,8 @@ def crowd(b: int, seconds: float, check: int) -> dict:
         t0 = time.perf_counter()
         pose = solver.solve(fr)
         t1 = time.perf_counter()
-        lq = pose.local_quat()
-        for k in range(b):
-            encoders[k].encode(AvatarFrame.from_pose(pose, k, float(fr.t_s[k]), float(fr.t_s[k]), local_quat=lq))
+        encoder.encode(range(b), pose.local_quat(), pose.root_pos_m, fr.t_s, fr.t_s, pose.posture, pose.kneel_style,
+                       fr.valid)
         t2 = time.perf_counter()
         t_solve += t1 - t0
         t_enc += t2 - t1

@@ -7,7 +7,7 @@ B avatars replay the bundled 120 Hz walk-and-kneel recording at different offset
 call) and go through the daemon's path: parse (samples into the newest-sample holders,
 then stacked into the tick's frames), solve (``NaturalSolver.solve``, split into
 calibrate and offset, legs, spine, arms, fingers and the rest), forward kinematics,
-encode (``StreamEncoder``, every avatar) and send (the frame message assembled). The
+encode (every avatar in one ``BatchEncoder.encode`` call) and send (the frame message assembled). The
 solver's stages are timed by wrapping the functions ``NaturalSolver.solve`` calls, so
 the table follows the real code. Prints ms per tick and µs per avatar frame per stage,
 and per avatar frame the ratio against B = 1 measured in the same run.
@@ -34,7 +34,7 @@ from avatar_server.sensors import Role, SensorFrames, SensorSample  # noqa: E402
 from avatar_server.skeleton import BodyDimensions, build_skeleton, forward_kinematics  # noqa: E402
 from avatar_server.solvers import natural as natural_mod  # noqa: E402
 from avatar_server.solvers.natural import NaturalSolver  # noqa: E402
-from avatar_server.wire import AvatarFrame, StreamEncoder, assemble_frame_message  # noqa: E402
+from avatar_server.wire import BatchEncoder, assemble_frame_message  # noqa: E402
 
 RECORDING = "cmu_131_01_walk_kneel.avrec"
 # functions of avatar_server.solvers.natural timed as stages (name in that module -> stage)
@@ -106,7 +106,9 @@ def profile(b: int, ticks: int, hetero: bool) -> dict[str, float]:
     n = len(frames)
     starts = [(37 * k) % n for k in range(b)]
     lat = [LatestInput() for _ in range(b)]
-    encoders = [StreamEncoder(skels[k], k) for k in range(b)]
+    encoder = BatchEncoder(skel.parents)
+    for k in range(b):
+        encoder.add(k, skels[k])
     saved = {k: getattr(natural_mod, k) for k in SOLVER_STAGES if hasattr(natural_mod, k)}
     timers = Timers()
     warm = 20
@@ -132,9 +134,8 @@ def profile(b: int, ticks: int, hetero: bool) -> dict[str, float]:
             else:
                 forward_kinematics(skel, pose.local_rot, pose.root_pos_m)
             t3 = time.perf_counter()
-            lq = pose.local_quat()
-            sections = [encoders[k].encode(AvatarFrame.from_pose(pose, k, float(fr.t_s[k]), float(fr.t_s[k]),
-                                                                 local_quat=lq)) for k in range(b)]
+            sections = encoder.encode(range(b), pose.local_quat(), pose.root_pos_m, fr.t_s, fr.t_s, pose.posture,
+                                      pose.kneel_style, fr.valid)
             t4 = time.perf_counter()
             last = None if prev_sections is None else sections[0].frame - 1
             assemble_frame_message(tick, 0.0, [s.bytes_for(last) for s in sections])
