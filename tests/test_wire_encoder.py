@@ -219,3 +219,39 @@ def test_packing_rows_equals_the_bit_writer(rows):
             if w:
                 bw.write(v, w)
         assert buf[start[i]:start[i] + length[i]] == bw.getvalue()
+
+
+def test_the_daemon_encodes_a_tick_in_one_call_as_the_original_did_avatar_by_avatar(solved):
+    """TickEncoder (daemon/codec.py) against what the daemon sent before, one ReferenceEncoder per avatar."""
+    from types import SimpleNamespace
+
+    from avatar_server.daemon.codec import TickEncoder
+    from avatar_server.daemon.scene import SolvedAvatar
+    from avatar_server.solvers.pose import Pose
+
+    skel, pose, t_s = solved("cmu_139_16_get_up.avrec")
+    avatars = [SimpleNamespace(id=k, skeleton=skel) for k in (4, 2, 7)]
+    tick_enc = TickEncoder()
+    refs = {}
+    for a in avatars:
+        tick_enc.new_stream(a)
+        refs[a.id] = ReferenceEncoder(skel, a.id)
+    for tick in range(12):
+        if tick == 6:  # a new stream (skeleton changed): a keyframe next, frame numbers going on
+            tick_enc.new_stream(avatars[1])
+            refs[2] = ReferenceEncoder(skel, 2, first_frame=refs[2].last_frame + 1)
+        solved_avatars = []
+        for k, a in enumerate(avatars):
+            i = (30 * k + tick) % len(pose)
+            one = Pose(pose.root_pos_m[i:i + 1], pose.local_rot[i:i + 1], pose.posture[i:i + 1],
+                       pose.kneel_style[i:i + 1], pose.reached[i:i + 1])
+            sensor_t = np.array([t_s[i], t_s[i] - 0.004, -np.inf if k == 1 else t_s[i] - 0.3, t_s[i]])
+            solved_avatars.append(SolvedAvatar(a, one, float(t_s[i]), sensor_t, np.array([True, True, k != 1, True])))
+        t_solve = float(t_s[tick]) + 0.0031
+        got = tick_enc.encode(solved_avatars, t_solve)
+        for s, sec in zip(solved_avatars, got, strict=True):
+            ages = tuple(1e3 * (t_solve - t) if math.isfinite(t) else math.inf for t in s.sensor_t_s.tolist())
+            want = refs[s.avatar.id].encode(AvatarFrame.from_pose(s.pose, 0, s.t_sample_s, t_solve,
+                                                                  tuple(s.sensor_valid.tolist()), ages))
+            _same(want, sec)
+    assert tick_enc.streams[7].error_bound_m == refs[7].error_bound_m

@@ -237,7 +237,7 @@ _CONJ_MUL_TERMS = tuple(tuple((QMUL_SIGN[o, t], t, QMUL_INDEX[o, t]) for t in ra
 SCALAR_SNAPS = 8
 """Fewer joints than this to snap in a tree level are snapped one by one in plain floats."""
 
-WIDE_AVATARS = 48
+WIDE_AVATARS = 320
 """From this many avatars the walk multiplies quaternions component by component (less memory
 traffic); below it with expanded copies (fewer numpy calls)."""
 
