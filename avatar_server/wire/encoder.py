@@ -242,22 +242,22 @@ WIDE_AVATARS = 320
 traffic); below it with expanded copies (fewer numpy calls)."""
 
 
-def _walk(lay: _Layout, lq: np.ndarray, prev_q: np.ndarray, prev_v: np.ndarray,
-          cos_half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _walk(lay: _Layout, lq: np.ndarray, quats: np.ndarray, vals: np.ndarray, cos_half: np.ndarray) -> None:
     """The lattice walk of :func:`_quantize_one` for many avatars at once, one tree level per step.
 
-    lq, prev_q: (J, 4, B) local and kept quaternions; prev_v: (J, B) kept point values
-    (:meth:`_Layout.value`; -1 and prev_q = 0 for an avatar without a reconstruction); all in
-    walk order. cos_half: (B,). Returns the new point values (J, B) and quaternions (J, 4, B).
+    lq: (J, 4, B) local quaternions; quats (J, 4, B) and vals (J, B): the kept quaternions and
+    point values (:meth:`_Layout.value`; 0 and -1 for an avatar without a reconstruction),
+    replaced in place by the new ones (a level's kept values are read before it is written);
+    all in walk order. cos_half: (B,).
     """
+    prev_q, prev_v = quats, vals
     step, vm, shift = lay.step, lay.vm, 3 * lay.bits
     wide = lq.shape[2] >= WIDE_AVATARS
     if wide:
         tmp = np.empty((max(z - a for a, z, _, _ in lay.blocks), lq.shape[2]))
     else:
         lqx, qx = _expand(lq), _expand(prev_q)
-    quats, vals = prev_q.copy(), prev_v.copy()
-    err = np.empty_like(lq)
+    err = np.empty(lq.shape)
     for a, z, par, need_err in lay.blocks:
         if par is None:
             t = lq[a:z]
@@ -284,7 +284,6 @@ def _walk(lay: _Layout, lq: np.ndarray, prev_q: np.ndarray, prev_v: np.ndarray,
                 _conj_mul(t, quats[a:z], err[a:z], tmp[:z - a])
             else:
                 np.add.reduce(t[:, :, None] * (_expand(quats[a:z]) if m else qx[a:z]), axis=1, out=err[a:z])
-    return vals, quats
 
 
 def _quantize_one(lay: _Layout, lq: list, prev_v: list | None, prev_q: list | None,
@@ -694,7 +693,7 @@ class BatchEncoder:
         """Quantize (B, J, 4) local rotations against the reconstruction and keep the result as
         the new one; the new point values, (J, B) in walk order."""
         lay = self._lay
-        lq = lq[:, lay.order]
+        lq_wire, lq = lq, lq[:, lay.order]
         if len(rows) < WALK_MIN_AVATARS:  # one avatar at a time, its reconstruction kept as lists
             out = np.empty((self.n_joints, len(rows)), dtype=np.int64)
             for b, row in enumerate(rows):
@@ -705,16 +704,14 @@ class BatchEncoder:
                 self._lists[row] = (v, q)
                 out[:, b] = v
             return out
-        prev_q = self._quats[:, :, sel]
-        prev_v = self._vals[:, sel]
+        quats, vals = self._quats[:, :, sel], self._vals[:, sel]  # updated in place (copies for index rows)
         if not has.all():  # no reconstruction: nothing passes the keep test, and no index to keep
-            prev_q, prev_v = prev_q.copy(), prev_v.copy()
-            prev_q[:, :, ~has] = 0.0
-            prev_v[:, ~has] = -1
-        vals, quats = _walk(lay, np.ascontiguousarray(lq.transpose(1, 2, 0)), np.ascontiguousarray(prev_q),
-                            np.ascontiguousarray(prev_v), self._cos_half[sel])
-        self._vals[:, sel] = vals
-        self._quats[:, :, sel] = quats
+            quats[:, :, ~has] = 0.0
+            vals[:, ~has] = -1
+        _walk(lay, lq_wire.transpose(1, 2, 0)[lay.order], quats, vals, self._cos_half[sel])
+        if not isinstance(sel, slice):
+            self._quats[:, :, sel] = quats
+            self._vals[:, sel] = vals
         return vals
 
     def _flush_lists(self) -> None:
