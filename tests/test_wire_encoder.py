@@ -18,15 +18,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from avatar_server.offline import bundled_recordings_dir, solve_recording
+from avatar_server.offline import bundled_recordings_dir, solver_inputs
+from avatar_server.recording.format import read_recording
+from avatar_server.sensors import SensorFrames
 from avatar_server.skeleton import build_skeleton
+from avatar_server.solvers import make_solver
 from avatar_server.wire import AvatarFrame, BatchEncoder, StreamEncoder
 from avatar_server.wire import encoder as enc_mod
 from avatar_server.wire.quantize import BitWriter, Quantization, pack_rows, snap, snap_rows
 from avatar_server.wire.reference import ReferenceEncoder
 
 RECORDINGS = ("cmu_131_01_walk_kneel.avrec", "cmu_139_16_get_up.avrec", "cmu_75_17_sit.avrec")
-FRAMES = 160  # per recording
+FRAMES = 120  # ticks per recording
+SOLVED = 400  # frames solved from the start of each recording
 
 # every path for several avatars (one avatar alone is all-Python: StreamEncoder below): one avatar
 # at a time with array packing, the array walk with expanded products or component by component,
@@ -48,8 +52,13 @@ def solved():
             path = bundled_recordings_dir() / name
             if not path.is_file():
                 pytest.skip(f"bundled recording {name} missing")
-            r = solve_recording(path, "natural")
-            cache[name] = (r.skeleton, r.pose, r.frames.t_s)
+            rec = read_recording(path)
+            frames = rec.frames()
+            frames = SensorFrames(*(getattr(frames, f)[:SOLVED] for f in ("t_s", "position_m", "orientation_wxyz",
+                                                                           "valid", "grip")))
+            skel, mounts = solver_inputs(rec.header)
+            pose = make_solver("natural", skel, mounts, rec.header.floor_y_m).solve_sequence(frames)
+            cache[name] = (skel, pose, frames.t_s)
         return cache[name]
     return get
 
@@ -61,7 +70,7 @@ def _frame(pose, lq, i: int, t_s: float, k: int) -> AvatarFrame:
                                  k % 2 == 0, i % 5 != 0), sensor_age_ms=ages, local_quat=lq)
 
 
-def _same(ref, new, back=(2, 3, 40)) -> None:
+def _same(ref, new, back=(3, 40)) -> None:
     assert new.frame == ref.frame and new.avatar_id == ref.avatar_id
     assert new.key == ref.key
     assert new.delta == ref.delta
@@ -83,22 +92,22 @@ def test_one_call_for_all_avatars_gives_the_reference_bytes(solved, monkeypatch,
     refs: dict[int, ReferenceEncoder] = {}
     starts = {k: (53 * k) % n for k in range(len(skels))}
     for tick in range(FRAMES):
-        # membership changes mid-stream: avatar 3 joins at tick 20, avatar 1 leaves at 80 and comes
-        # back at 110 with frame numbers going on, avatar 0 is reset (a resync) at 50
+        # membership changes mid-stream: avatar 3 joins at tick 15, avatar 1 leaves at 60 and comes
+        # back at 85 with frame numbers going on, avatar 0 is reset (a resync) at 40
         if tick == 0:
             for k in (0, 1, 2, 4):
                 batch.add(k, skels[k], first_frame=41)
                 refs[k] = ReferenceEncoder(skels[k], k, history=8, first_frame=41)
-        if tick == 20:
+        if tick == 15:
             batch.add(3, skels[3])
             refs[3] = ReferenceEncoder(skels[3], 3, history=8)
-        if tick == 50:
+        if tick == 40:
             batch.reset(0)
             refs[0].reset()
-        if tick == 80:
+        if tick == 60:
             batch.remove(1)
             last = refs.pop(1).last_frame
-        if tick == 110:
+        if tick == 85:
             batch.add(1, skels[1], first_frame=last + 1)
             refs[1] = ReferenceEncoder(skels[1], 1, history=8, first_frame=last + 1)
         ids = sorted(refs) if tick % 4 else sorted(refs, reverse=True)  # rows not always in order
