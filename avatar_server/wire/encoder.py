@@ -32,7 +32,7 @@ DEFAULT_MAX_ERROR_M = 1e-3
 DEFAULT_HISTORY = 32
 """Frames an avatar's stream remembers, so a client that missed frames can get a delta from its last one."""
 
-WALK_MIN_AVATARS = 16
+WALK_MIN_AVATARS = 14
 """From this many avatars in one call the lattice walk runs on arrays, one tree level at a time;
 below it one avatar at a time in plain floats (the packing is on arrays either way)."""
 
@@ -476,7 +476,13 @@ class BatchEncoder:
 
     def encode_frames(self, avatar_ids, frames: list[AvatarFrame]) -> list[Section]:
         """:meth:`encode` from one :class:`AvatarFrame` per avatar."""
-        return self.encode(avatar_ids, np.array([f.local_quat for f in frames], dtype=float),
+        ids = [int(a) for a in avatar_ids]
+        if len(ids) == 1 and len(frames) == 1 and ids[0] in self._streams:
+            f = frames[0]
+            lq = self._local_quats(ids, np.asarray(f.local_quat, dtype=float)[None])[0]
+            return [self._encode_one(self._streams[ids[0]], lq, f.root_pos_m, f.t_sensor_s, f.t_solve_s, f.posture,
+                                     f.kneel_style, f.sensor_valid, f.sensor_age_ms)]
+        return self.encode(ids, np.array([f.local_quat for f in frames], dtype=float),
                            np.array([f.root_pos_m for f in frames], dtype=float),
                            [f.t_sensor_s for f in frames], [f.t_solve_s for f in frames],
                            [f.posture for f in frames], [f.kneel_style for f in frames],
