@@ -1,6 +1,6 @@
 """The wire encoder: the batch encoder against the original one, same process, same frames.
 
-    python benchmarks/encode.py [--batches 1 8 100 1000] [--ticks 60] [--clip NAME]
+    python benchmarks/encode.py [--batches 1 8 100 1000] [--ticks 200] [--clip NAME]
 
 B avatars replay a bundled recording (the natural solver's poses, solved once up front) at
 different offsets. Each tick the *new* path encodes all B avatars in one
@@ -88,7 +88,7 @@ def run(b: int, ticks: int, solved) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 8, 100, 1000])
-    ap.add_argument("--ticks", type=int, default=60, help="ticks per batch size (fewer for large B)")
+    ap.add_argument("--ticks", type=int, default=200, help="ticks per batch size (at most 6000 / B)")
     ap.add_argument("--clip", default=CLIP, help="a bundled recording")
     args = ap.parse_args(argv)
     r = solve_recording(bundled_recordings_dir() / args.clip, "natural")
