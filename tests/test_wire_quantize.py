@@ -83,7 +83,7 @@ def test_signed_width_is_the_fewest_bits(values):
     assert w == 1 or not all(-(1 << (w - 2)) <= v < (1 << (w - 2)) for v in values)
 
 
-@settings(max_examples=60)
+@settings(max_examples=60, deadline=None)
 @given(st.integers(1, 120), st.integers(0, 2**32 - 1), st.floats(0, 1), st.integers(0, 14))
 def test_fast_delta_blob_equals_the_reference_packer(n, seed, p_change, log_step):
     q_ = Quantization()

@@ -752,13 +752,23 @@ class BatchEncoder:
     def _delta_between(self, row: int, aid: int, base_frame: int, frame: int) -> bytes | None:
         h = self._history_len
         sb, sf = base_frame % h, frame % h
-        if base_frame >= frame or self._hist_frame[row, sb] != base_frame or self._hist_frame[row, sf] != frame:
+
+        def remembered() -> bool:
+            return self._hist_frame[row, sb] == base_frame and self._hist_frame[row, sf] == frame
+
+        if base_frame >= frame or not remembered():
             return None
-        buf, start, length = self._delta_blobs(self._hist_vals[row, sb][:, None], self._hist_vals[row, sf][:, None])
-        t_sensor, solve_us, flags = self._hist_head[row, sf].tolist()
+        # copies, then the frame numbers again: the solve thread may be writing the next frame over one
+        # of these slots meanwhile (it writes a slot's frame number first, then its contents)
+        base, new = self._hist_vals[row, sb].copy(), self._hist_vals[row, sf].copy()
+        head, ages = self._hist_head[row, sf].tolist(), self._hist_ages[row, sf].tobytes()
         droot = (self._hist_root[row, sf] - self._hist_root[row, sb]).tolist()
-        return pack_section(aid, frame, frame - base_frame, t_sensor, int(solve_us), int(flags),
-                            self._hist_ages[row, sf].tobytes(), tuple(droot), buf[start[0]:start[0] + length[0]])
+        if not remembered():
+            return None
+        buf, start, length = self._delta_blobs(base[:, None], new[:, None])
+        t_sensor, solve_us, flags = head
+        return pack_section(aid, frame, frame - base_frame, t_sensor, int(solve_us), int(flags), ages, tuple(droot),
+                            buf[start[0]:start[0] + length[0]])
 
 
 class StreamEncoder:
