@@ -137,7 +137,7 @@ def quat_from_lattice(points: np.ndarray, q_: Quantization) -> np.ndarray:
     big = np.sqrt(np.maximum(0.0, 1.0 - (small[..., 0] ** 2 + small[..., 1] ** 2 + small[..., 2] ** 2)))
     # slot i: the big one if k == i, else small[i - 1] after k, small[i] before it
     out = np.take_along_axis(np.concatenate([small, big[..., None]], axis=-1), _INSERT[k], axis=-1)
-    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+    return out / np.sqrt(np.add.reduce(out * out, axis=-1, keepdims=True))  # np.linalg.norm's own sum
 
 
 _INSERT = np.array([[3, 0, 1, 2], [0, 3, 1, 2], [0, 1, 3, 2], [0, 1, 2, 3]])
