@@ -47,6 +47,7 @@ SOLVER_STAGES = {
     "solve_arm_natural": "arms",
     "solve_arms_natural": "arms",
     "solve_fingers": "fingers",
+    "solve_both_hands": "fingers",
 }
 ORDER = ("parse", "calibrate+offset", "legs", "spine", "arms", "fingers", "solve other", "forward kinematics",
          "encode", "send")

@@ -66,3 +66,38 @@ def solve_fingers(geom: HandGeometry, grip: np.ndarray, local_rot: np.ndarray) -
     g = np.clip(np.nan_to_num(np.asarray(grip, dtype=float)), 0.0, 1.0)[:, None]
     angle = geom.relaxed_rad + g * (geom.fist_rad - geom.relaxed_rad)  # (B, N)
     local_rot[:, geom.joints] = matrix_from_rotvec(geom.axes * angle[..., None])
+
+
+@dataclass(frozen=True)
+class BothHands:
+    """Both hands' finger joints as one set, so one call curls all of them."""
+
+    hands: tuple[HandGeometry, HandGeometry]
+
+    @cached_property
+    def joints(self) -> np.ndarray:
+        return np.concatenate([h.joints for h in self.hands])
+
+    @cached_property
+    def axes(self) -> np.ndarray:
+        return np.concatenate([h.axes for h in self.hands])
+
+    @cached_property
+    def relaxed_rad(self) -> np.ndarray:
+        return np.concatenate([h.relaxed_rad for h in self.hands])
+
+    @cached_property
+    def curl_rad(self) -> np.ndarray:
+        return np.concatenate([h.fist_rad - h.relaxed_rad for h in self.hands])
+
+    @cached_property
+    def side_of_joint(self) -> np.ndarray:
+        """0 (left) or 1 (right) for each of :attr:`joints`."""
+        return np.repeat([0, 1], [len(h.joints) for h in self.hands])
+
+
+def solve_both_hands(hands: BothHands, grip: np.ndarray, local_rot: np.ndarray) -> None:
+    """:func:`solve_fingers` for both hands at once; grip (B, 2) in 0..1, left then right."""
+    g = np.clip(np.nan_to_num(np.asarray(grip, dtype=float)), 0.0, 1.0)[:, hands.side_of_joint]  # (B, 2N)
+    angle = hands.relaxed_rad + g * hands.curl_rad
+    local_rot[:, hands.joints] = matrix_from_rotvec(hands.axes * angle[..., None])

@@ -16,7 +16,7 @@ from ..calibration import Mount, segment_frames
 from ..sensors import Role, SensorFrames
 from ..skeleton import Skeleton
 from .arms import ArmGeometry
-from .fingers import HandGeometry, solve_fingers
+from .fingers import BothHands, HandGeometry, solve_both_hands
 from .inputs import HeldSamples, hold_invalid
 from .legs import LegGeometry
 from .natural_arms import ArmRows, NaturalArmParams, arm_rows, solve_arms_natural
@@ -57,7 +57,7 @@ class NaturalSolver:
     def __post_init__(self) -> None:
         self.spine = SpineModel(self.skeleton, self.spine_params)
         self.arms = (ArmGeometry(self.skeleton, "l"), ArmGeometry(self.skeleton, "r"))
-        self.hands = (HandGeometry(self.skeleton, "l"), HandGeometry(self.skeleton, "r"))
+        self.hands = BothHands((HandGeometry(self.skeleton, "l"), HandGeometry(self.skeleton, "r")))
         self.legs = NaturalLegs(LegGeometry(self.skeleton), self.leg_params)
         self._held = HeldSamples()
         self._context: np.ndarray | None = None
@@ -104,8 +104,7 @@ class NaturalSolver:
         hands = [Role.LEFT_HAND, Role.RIGHT_HAND]
         pose.reached[:] = solve_arms_natural(self.arm_rows(len(frames)), vt1_rot, vt1_pos, seg_pos[:, hands],
                                              seg_rot[:, hands], pose.local_rot, self.arm_params)
-        for k in range(2):
-            solve_fingers(self.hands[k], frames.grip[:, k], pose.local_rot)
+        solve_both_hands(self.hands, frames.grip, pose.local_rot)
         return pose
 
     def solve(self, frames: SensorFrames) -> Pose:

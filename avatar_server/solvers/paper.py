@@ -15,7 +15,7 @@ from ..calibration import Mount, segment_frames
 from ..sensors import Role, SensorFrames
 from ..skeleton import Skeleton
 from .arms import ArmGeometry, shoulder_position, solve_arm_paper
-from .fingers import HandGeometry, solve_fingers
+from .fingers import BothHands, HandGeometry, solve_both_hands
 from .inputs import HeldSamples, hold_invalid
 from .legs import KneelParams, LegGeometry, PaperLegs
 from .pose import KneelStyle, Pose
@@ -40,7 +40,7 @@ class PaperSolver:
     def __post_init__(self) -> None:
         self.spine = SpineGeometry(self.skeleton)
         self.arms = (ArmGeometry(self.skeleton, "l"), ArmGeometry(self.skeleton, "r"))
-        self.hands = (HandGeometry(self.skeleton, "l"), HandGeometry(self.skeleton, "r"))
+        self.hands = BothHands((HandGeometry(self.skeleton, "l"), HandGeometry(self.skeleton, "r")))
         self.legs = PaperLegs(LegGeometry(self.skeleton), self.kneel)
         self._held = HeldSamples()
 
@@ -78,7 +78,7 @@ class PaperSolver:
         for k, (arm, role) in enumerate(zip(self.arms, (Role.LEFT_HAND, Role.RIGHT_HAND), strict=True)):
             sh_pos, parent_rot = shoulder_position(arm, vt1_rot, vt1_pos)
             pose.reached[:, k] = solve_arm_paper(arm, parent_rot, sh_pos, seg_pos[:, role], seg_rot[:, role], local)
-            solve_fingers(self.hands[k], frames.grip[:, k], local)
+        solve_both_hands(self.hands, frames.grip, local)
 
     # --- public API -------------------------------------------------------------
 
