@@ -234,16 +234,21 @@ def axis_rotation(axis: str, angle: np.ndarray) -> np.ndarray:
     angle = np.asarray(angle, dtype=float)
     if axis not in ("x", "y", "z"):
         raise ValueError(f"axis must be 'x', 'y' or 'z', not {axis!r}")
-    c, s = np.cos(angle), np.sin(angle)
-    i = "xyz".index(axis)
+    one, cos, sin = _AXIS_TEMPLATES["xyz".index(axis)]
+    # one + c cos + s sin, entry by entry (every product is by 0 or +-1: exact)
+    return one + np.cos(angle)[..., None, None] * cos + np.sin(angle)[..., None, None] * sin
+
+
+def _axis_templates(i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     j, k = (i + 1) % 3, (i + 2) % 3
-    m = np.zeros(angle.shape + (3, 3))
-    m[..., i, i] = 1.0
-    m[..., j, j] = c
-    m[..., k, k] = c
-    m[..., j, k] = -s
-    m[..., k, j] = s
-    return m
+    one, cos, sin = np.zeros((3, 3, 3))
+    one[i, i] = 1.0
+    cos[j, j] = cos[k, k] = 1.0
+    sin[j, k], sin[k, j] = -1.0, 1.0
+    return one, cos, sin
+
+
+_AXIS_TEMPLATES = [_axis_templates(i) for i in range(3)]
 
 
 def matrix_from_euler(angles: np.ndarray, order: str) -> np.ndarray:
