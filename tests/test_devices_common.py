@@ -20,7 +20,13 @@ from avatar_server.devices.common import (
 )
 from avatar_server.errors import UsageError
 from avatar_server.sensors import Role, SensorSample
-from avatar_server.transforms import matrix_from_euler, matrix_from_quat, quat_angle
+from avatar_server.transforms import (
+    matrix_from_euler,
+    matrix_from_quat,
+    quat_angle,
+    quat_from_matrix,
+    quat_multiply,
+)
 
 PURE_DEVICE_MODULES = ["avatar_server.devices", "avatar_server.devices.common", "avatar_server.devices.fastrak",
                        "avatar_server.devices.flock", "avatar_server.devices.liberty", "avatar_server.devices.hydra"]
@@ -70,6 +76,24 @@ def test_frame_inverse_round_trips():
         DeviceFrame(np.diag([1.0, 1.0, -1.0]))
     with pytest.raises(UsageError):
         DeviceFrame(unit="furlong")
+
+
+def test_orientation_is_the_quaternion_product_world_from_device_q_receiver_from_sensor():
+    # the frame applies qw * q * qs as one 4x4 matrix: check it against the product itself
+    rng = np.random.default_rng(3)
+    relabel = matrix_from_quat(np.array([0.5, 0.5, -0.5, 0.5]))
+    for turned in (0.0, 37.0, -120.0):
+        base = transmitter_frame(turned_deg=turned)
+        f = DeviceFrame(base.world_from_device, base.origin_m, relabel, "cm")
+        qw = quat_from_matrix(f.world_from_device)
+        qs = quat_from_matrix(f.receiver_from_sensor)
+        for _ in range(50):
+            q = rng.normal(size=4) * rng.uniform(0.5, 2.0)  # not unit: the result is normalised
+            want = quat_multiply(quat_multiply(qw, q), qs)
+            want = want / np.linalg.norm(want) * (1 if want[0] >= 0 else -1)
+            got = f.orientation_wxyz(tuple(q))
+            assert isinstance(got, np.ndarray) and got.shape == (4,) and got[0] >= 0
+            np.testing.assert_allclose(got, want, atol=1e-12)
 
 
 def test_record_to_sample():

@@ -4,6 +4,7 @@ headers, ASCII and binary, every orientation item, status record, startup sequen
 from __future__ import annotations
 
 import math
+import re
 import struct
 
 import numpy as np
@@ -210,3 +211,32 @@ def test_fuzz_never_raises_and_accounts_for_every_byte(data, chunk, binary):
     assert p.dropped_bytes + total + p.pending_bytes == len(stream)
     for r in out:
         assert np.all(np.isfinite(r.position_m)) and abs(np.linalg.norm(r.orientation_wxyz) - 1) < 1e-9
+
+
+NUMBER = re.compile(rb"[+-]?(?:\d+\.?\d*|\.\d+)(?:[Ee][+-]?\d+)?")
+"""An ASCII number field, blanks removed (spec section 1.4: fixed width, leading digits blank or zero)."""
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.text(alphabet="0123456789+-.eE i\tn_", min_size=7, max_size=7), st.integers(0, 6))
+def test_an_ascii_field_is_read_as_its_blank_stripped_number_or_the_record_is_bad(field, which):
+    # one of the 7 fields (x, y, z, q0..q3) of a good record replaced by ``field``
+    good = encode_record(1, (2, 11, 1), (0.5, -1.25, 3.0), (1.0, 0.0, 0.0, 0.0), binary=False)
+    off = 3 + 7 * which
+    data = good[:off] + field.encode() + good[off + 7:]
+    p = FastrakParser(FastrakConfig(stations=(1,), binary=False))
+    out = p.feed(data, 0.0)
+    text = field.encode().replace(b" ", b"")
+    if not NUMBER.fullmatch(text):
+        assert out == [] and p.bad_records >= 1
+        return
+    value = float(text)
+    values = [0.5, -1.25, 3.0, 1.0, 0.0, 0.0, 0.0]
+    values[which] = value
+    pos_ok = all(abs(v) <= 400 / 2.54 for v in values[:3])
+    quat_ok = abs(math.sqrt(sum(v * v for v in values[3:])) - 1.0) <= 0.01
+    if pos_ok and quat_ok:
+        (r,) = out
+        assert r.native_position + r.native_orientation == tuple(values)
+    else:
+        assert out == []

@@ -28,6 +28,13 @@ def test_word_packing_round_trips_every_representable_word():
     assert decode_word(0x00, 0x78) == -4096
 
 
+def test_decode_words_is_decode_word_for_every_byte_pair():
+    pairs = bytes(b for ls in range(256) for ms in range(256) for b in (ls, ms))
+    want = [decode_word(ls, ms) for ls in range(256) for ms in range(256)]
+    assert flock.decode_words(pairs) == want
+    assert flock.decode_words(b"") == []
+
+
 def test_worked_examples():
     cfg = FlockConfig(receivers=(2,))
     assert encode_record(cfg, (9.0, -4.5, 18.0), (0.5, 0.5, -0.5, 0.5), address=2) == EX_QUAT

@@ -119,8 +119,13 @@ class DeviceFrame:
         object.__setattr__(self, "world_from_device", w)
         object.__setattr__(self, "receiver_from_sensor", s)
         object.__setattr__(self, "origin_m", o)
-        object.__setattr__(self, "_qw", _quat_of_rotation(w))
-        object.__setattr__(self, "_qs", _quat_of_rotation(s))
+        qw, qs = _quat_of_rotation(w), _quat_of_rotation(s)
+        object.__setattr__(self, "_qw", qw)
+        object.__setattr__(self, "_qs", qs)
+        # qw * q * qs is linear in q: its 4x4 matrix, row by row, so a record costs 16 products
+        basis = ((1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+        columns = [qmul(qmul(qw, e), qs) for e in basis]
+        object.__setattr__(self, "_qm", tuple(col[r] for r in range(4) for col in columns))
         k = METRES_PER_UNIT[self.unit]
         object.__setattr__(self, "_m", tuple(tuple(float(v) * k for v in row) for row in w))
         object.__setattr__(self, "_o", tuple(float(v) for v in o))
@@ -137,7 +142,12 @@ class DeviceFrame:
 
     def orientation_wxyz(self, q: Quat) -> np.ndarray:
         """(4,) unit world_from_sensor (w, x, y, z) from device_from_receiver (w, x, y, z), normalised."""
-        w, x, y, z = qmul(qmul(self._qw, q), self._qs)  # type: ignore[attr-defined]
+        m00, m01, m02, m03, m10, m11, m12, m13, m20, m21, m22, m23, m30, m31, m32, m33 = self._qm  # type: ignore
+        a, b, c, d = q
+        w = m00 * a + m01 * b + m02 * c + m03 * d
+        x = m10 * a + m11 * b + m12 * c + m13 * d
+        y = m20 * a + m21 * b + m22 * c + m23 * d
+        z = m30 * a + m31 * b + m32 * c + m33 * d
         n = math.sqrt(w * w + x * x + y * y + z * z) or 1.0
         if w < 0:
             n = -n
@@ -167,9 +177,10 @@ def transmitter_frame(origin_m=(0.0, 0.0, 0.0), unit: str = "in", turned_deg: fl
 # --- the parsed record ---------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+@dataclass(slots=True, eq=False)
 class Record:
-    """One sensor reading as parsed, converted to our frame at the edge.
+    """One sensor reading as parsed, converted to our frame at the edge. Read-only by convention,
+    not frozen: a frozen dataclass's ``__init__`` costs a quarter of a parse.
 
     station: the device's station / bird address / controller index (1-based for serial
     devices). t_s: host monotonic time of the arrival of the record's first byte.
@@ -235,6 +246,8 @@ class StreamParser:
     """
 
     max_record_len: int = 1
+    min_record_len: int = 1
+    """The shortest record the parser accepts (subclasses set both from their config)."""
 
     def __init__(self, keep_raw: bool = False) -> None:
         self.keep_raw = keep_raw
@@ -280,6 +293,8 @@ class StreamParser:
 
     def _complete_record_inside(self, buf: bytearray, i: int) -> bool:
         n = len(buf)
+        if n - (i + 1) < self.min_record_len:
+            return False  # no room for one (the usual case: the tail of a read)
         j = self._hunt(buf, i + 1)
         while j < n:
             code, _ = self._at(buf, j, 0.0)
@@ -296,16 +311,17 @@ class StreamParser:
         self._chunks.append((self._base + len(buf), float(t_arrival_s)))
         buf += data
         out: list[Record] = []
+        hunt, at, time_at, base = self._hunt, self._at, self._time_at, self._base
         n = len(buf)
         i = 0
         while i < n:
-            j = self._hunt(buf, i)
+            j = hunt(buf, i)
             if j > i:
                 self.dropped_bytes += j - i
                 i = j
                 if i >= n:
                     break
-            code, value = self._at(buf, i, self._time_at(self._base + i))
+            code, value = at(buf, i, time_at(base + i))
             if code > 0:
                 out.append(value)  # type: ignore[arg-type]
                 self.records += 1

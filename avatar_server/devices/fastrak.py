@@ -21,7 +21,6 @@ space: the list must end with item 1 or 0), the number fields (finite, |q| = 1 +
 from __future__ import annotations
 
 import math
-import re
 import struct
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -71,7 +70,6 @@ _BIN_CODE = {"space": "c", "crlf": "2s", "stylus": "c", "pos": "3f", "euler": "3
 MAX_POSITION_CM = 400.0
 _UNIT_PER_CM = {"in": 1 / 2.54, "cm": 1.0}
 _STATUS_OK = frozenset(b" ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz")
-_NUM = re.compile(rb"[+-]?(?:\d+\.?\d*|\.\d+)(?:[Ee][+-]?\d+)?")
 
 
 def station_char(station: int) -> int:
@@ -192,29 +190,42 @@ def encode_record(station: int, items, position, orientation_wxyz, *, binary: bo
 # --- parsing ---------------------------------------------------------------------------------
 
 
-def _ascii_number(field_: bytes) -> float | None:
-    s = field_.replace(b" ", b"")
-    if not _NUM.fullmatch(s):
-        return None
-    return float(s)
+_NUMBER_CHARS = b"0123456789+-.eE "
 
 
 class _Layout:
-    """Where each item of one station's list sits in its record."""
+    """Where each item of one station's list sits in its record: ``text`` (where, expected) for
+    the space and CR LF items, ``stylus``, and per numeric kind where its values are (binary:
+    a slice of the unpacked tuple; ASCII: the (start, end) of each fixed-width field)."""
 
     def __init__(self, items: tuple[int, ...], binary: bool) -> None:
         self.items = items
         self.binary = binary
         self.length = record_length(items, binary)
         self.struct = struct.Struct("<" + "".join(_BIN_CODE[ITEMS[i][0]] for i in items))
-        self.fields: list[tuple[str, int, int, int]] = []  # kind, offset, count, width
-        off = 3
+        self.text: list[tuple[int | slice, bytes]] = []
+        self.stylus: int | slice | None = None
+        self.numbers: dict[str, slice | list[tuple[int, int]]] = {}
+        self.number_spans: list[tuple[int, int]] = []  # ASCII: the numeric fields' bytes, for one charset check
+        off, k = 3, 0  # byte offset (ASCII), index into the unpacked tuple (binary)
         for i in items:
             kind, alen, blen = ITEMS[i]
+            size = blen if binary else alen
             n = _N_VALUES.get(kind, 1)
-            width = (blen if binary else alen) // n if kind in _N_VALUES else (blen if binary else alen)
-            self.fields.append((kind, off, n, width))
-            off += blen if binary else alen
+            if kind in _N_VALUES:
+                width = size // n
+                self.numbers[kind] = (slice(k, k + n) if binary
+                                      else [(off + c * width, off + (c + 1) * width) for c in range(n)])
+                if not binary:
+                    self.number_spans.append((off, off + size))
+            else:
+                at = k if binary else slice(off, off + size)
+                if kind == "stylus":
+                    self.stylus = at
+                else:
+                    self.text.append((at, b" " if kind == "space" else b"\r\n"))
+            off += size
+            k += n
 
 
 class FastrakParser(StreamParser):
@@ -226,6 +237,7 @@ class FastrakParser(StreamParser):
         self.frame = config.frame.with_unit(config.unit)
         self._layouts = {station_char(s): (s, _Layout(config.items_of(s), config.binary)) for s in config.stations}
         self.max_record_len = max(lay.length for _, lay in self._layouts.values())
+        self.min_record_len = min(lay.length for _, lay in self._layouts.values())
         self._pos_limit = MAX_POSITION_CM * _UNIT_PER_CM[config.unit]
 
     def _hunt(self, buf: bytearray, i: int) -> int:
@@ -247,55 +259,17 @@ class FastrakParser(StreamParser):
         station, lay = entry
         if n < lay.length:
             return NEED_MORE, None
-        raw = bytes(buf[i:i + lay.length])
-        rec = self._decode(raw, station, lay, status, t)
+        rec = self._decode(buf, i, station, lay, status, t)
         if rec is None:
             return BAD, 1
         return lay.length, rec
 
-    def _decode(self, raw: bytes, station: int, lay: _Layout, status: int, t: float) -> Record | None:
-        values: dict[str, tuple[float, ...]] = {}
-        stylus = 0
-        if lay.binary:
-            parts = lay.struct.unpack_from(raw, 3)
-            k = 0
-            for kind, _off, count, _w in lay.fields:
-                if kind in _N_VALUES:
-                    vals = parts[k:k + count]
-                    k += count
-                    for v in vals:
-                        if not math.isfinite(v):
-                            return None
-                    values[kind] = vals
-                else:
-                    b = parts[k]
-                    k += 1
-                    if kind == "space" and b != b" " or kind == "crlf" and b != b"\r\n":
-                        return None
-                    if kind == "stylus":
-                        if b not in (b"0", b"1"):
-                            return None
-                        stylus = b == b"1"
-        else:
-            for kind, off, count, width in lay.fields:
-                if kind == "space":
-                    if raw[off] != 0x20:
-                        return None
-                elif kind == "crlf":
-                    if raw[off:off + 2] != b"\r\n":
-                        return None
-                elif kind == "stylus":
-                    if raw[off] not in b"01":
-                        return None
-                    stylus = raw[off] == 0x31
-                else:
-                    vals = []
-                    for c in range(count):
-                        v = _ascii_number(raw[off + c * width:off + (c + 1) * width])
-                        if v is None:
-                            return None
-                        vals.append(v)
-                    values[kind] = tuple(vals)
+    def _decode(self, buf: bytearray, i: int, station: int, lay: _Layout, status: int,
+                t: float) -> Record | None:
+        got = _binary_values(buf, i, lay) if lay.binary else _ascii_values(buf, i, lay)
+        if got is None:
+            return None
+        values, stylus = got
         pos = values["pos"]
         lim = self._pos_limit
         if not (-lim <= pos[0] <= lim and -lim <= pos[1] <= lim and -lim <= pos[2] <= lim):
@@ -318,9 +292,57 @@ class FastrakParser(StreamParser):
                     return None
             q = cols[0] + cols[1] + cols[2]
             native_q = quat_wxyz_from_columns(*cols)
-        return Record(station, t, self.frame.position_m(pos), self.frame.orientation_wxyz(native_q),
-                      tuple(pos), tuple(q), 0 if status == 0x20 else status, int(stylus),
-                      raw=raw if self.keep_raw else None)
+        frame = self.frame
+        return Record(station, t, frame.position_m(pos), frame.orientation_wxyz(native_q), pos, q,
+                      0 if status == 0x20 else status, stylus,
+                      raw=bytes(buf[i:i + lay.length]) if self.keep_raw else None)
+
+
+def _stylus_if_text_ok(parts, lay: _Layout) -> int | None:
+    """The stylus bit (0 when it is not listed) if the space and CR LF items hold what they must and
+    the stylus is '0' or '1', else None. ``parts``: the unpacked tuple (binary) or the record's bytes
+    (ASCII); either gives the items' bytes at ``lay``'s places."""
+    for at, want in lay.text:
+        if parts[at] != want:
+            return None
+    if lay.stylus is None:
+        return 0
+    b = parts[lay.stylus]
+    return 1 if b == b"1" else 0 if b == b"0" else None
+
+
+def _binary_values(buf: bytearray, i: int, lay: _Layout):
+    """({kind: floats}, stylus) of a binary record; None unless its text items and floats are good."""
+    v = lay.struct.unpack_from(buf, i + 3)
+    stylus = _stylus_if_text_ok(v, lay)
+    if stylus is None:
+        return None
+    values = {kind: v[at] for kind, at in lay.numbers.items()}
+    for vals in values.values():
+        if not math.isfinite(sum(vals)):  # float32 sums cannot overflow: inf or nan means one was
+            return None
+    return values, stylus
+
+
+def _ascii_values(buf: bytearray, i: int, lay: _Layout):
+    """({kind: floats}, stylus) of an ASCII record; None unless every field is good. A number is its
+    field with the blanks removed (leading digits may be blank): a sign or none, digits with at most
+    one point (at least one digit), an exponent (E, sign, digits) or none. float() reads exactly that
+    once the charset check has kept out what else it takes (inf, nan, underscores, other whitespace)."""
+    raw = bytes(buf[i:i + lay.length])
+    stylus = _stylus_if_text_ok(raw, lay)
+    if stylus is None:
+        return None
+    for a, b in lay.number_spans:
+        if raw[a:b].translate(None, _NUMBER_CHARS):
+            return None
+    values = {}
+    try:
+        for kind, fields in lay.numbers.items():
+            values[kind] = tuple([float(raw[a:b].replace(b" ", b"")) for a, b in fields])
+    except ValueError:
+        return None
+    return values, stylus
 
 
 # --- status record (`S`) ----------------------------------------------------------------------

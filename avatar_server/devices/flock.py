@@ -114,6 +114,12 @@ def decode_word(ls: int, ms: int) -> int:
     return w - 0x10000 if w & 0x8000 else w
 
 
+def decode_words(pairs: bytes | bytearray) -> list[int]:
+    """:func:`decode_word` of every LS/MS byte pair in ``pairs`` (an even number of bytes), in one pass."""
+    return [((((ms & 0x7F) << 9) | ((ls & 0x7F) << 2)) ^ 0x8000) - 0x8000
+            for ls, ms in zip(pairs[0::2], pairs[1::2], strict=True)]
+
+
 def encode_words(words, first: bool = True) -> bytes:
     """Words (ints, -32768..32767) as LS/MS byte pairs; the phasing bit on the first byte if ``first``."""
     out = bytearray()
@@ -211,7 +217,7 @@ class FlockParser(StreamParser):
         super().__init__(keep_raw)
         self.config = config = config or FlockConfig()
         self.frame = config.frame.with_unit("in")
-        self.max_record_len = self._len = config.record_length
+        self.max_record_len = self.min_record_len = self._len = config.record_length
         self._nwords = config.words
         _, _, self._has_pos, self._orient = FORMATS[config.data_format]
         self._addresses = frozenset(config.receivers)
@@ -229,27 +235,26 @@ class FlockParser(StreamParser):
             return BAD, m.start() - i  # a byte was lost: restart at the next phasing byte
         if end - i < self._len:
             return NEED_MORE, None
-        raw = bytes(buf[i:end])
-        rec = self._decode(raw, t)
+        rec = self._decode(buf, i, t)
         if rec is None:
             return BAD, 1
         return self._len, rec
 
-    def _decode(self, raw: bytes, t: float) -> Record | None:
+    def _decode(self, buf: bytearray, i: int, t: float) -> Record | None:
         cfg = self.config
-        k = 2 * self._nwords
+        k = i + 2 * self._nwords
         button = 0
         if cfg.buttons:
-            button = raw[k]
+            button = buf[k]
             if button not in BUTTON_VALUES:
                 return None
             k += 1
         station = cfg.receivers[0]
         if cfg.group:
-            station = raw[k]
+            station = buf[k]
             if station not in self._addresses:
                 return None
-        words = [decode_word(raw[j], raw[j + 1]) for j in range(0, 2 * self._nwords, 2)]
+        words = decode_words(buf[i:i + 2 * self._nwords])
         w = 0
         pos: tuple[float, ...] = (0.0, 0.0, 0.0)
         if self._has_pos:
@@ -259,17 +264,18 @@ class FlockParser(StreamParser):
         native: tuple[float, ...] = ()
         q = (1.0, 0.0, 0.0, 0.0)
         if self._orient == "quat":
-            native = q = tuple(v / 32768.0 for v in words[w:w + 4])  # type: ignore[assignment]
-            norm = math.sqrt(sum(c * c for c in q))
-            if abs(norm - 1.0) > 0.02:
+            native = q = (words[w] / 32768.0, words[w + 1] / 32768.0, words[w + 2] / 32768.0, words[w + 3] / 32768.0)
+            qw, qx, qy, qz = q
+            if abs(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz) - 1.0) > 0.02:
                 return None
             if cfg.invert_quaternion:
-                q = (q[0], -q[1], -q[2], -q[3])
+                q = (qw, -qx, -qy, -qz)
         elif self._orient == "angles":
-            native = tuple(v * 180.0 / 32768.0 for v in words[w:w + 3])
+            native = (words[w] * 180.0 / 32768.0, words[w + 1] * 180.0 / 32768.0, words[w + 2] * 180.0 / 32768.0)
             q = quat_wxyz_from_azelroll_deg(*native)
-        return Record(station, t, self.frame.position_m(pos), self.frame.orientation_wxyz(q), pos, native,
-                      0, button, raw=raw if self.keep_raw else None)
+        frame = self.frame
+        return Record(station, t, frame.position_m(pos), frame.orientation_wxyz(q), pos, native, 0, button,
+                      raw=bytes(buf[i:i + self._len]) if self.keep_raw else None)
 
 
 # --- replies ------------------------------------------------------------------------------------

@@ -65,12 +65,13 @@ def parse_feature_report(buf: bytes) -> str | None:
     return None
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(slots=True, eq=False)
 class HydraController:
     """One controller of a report. position_m (3,), orientation_wxyz (4,): our frame.
     native_position_mm / native_quat: as on the wire (counts / 32768, not normalised).
     buttons: bit mask (:data:`BUTTONS`), joystick: (x, y) in -1..1, trigger: 0..1.
-    valid: the quaternion was close to unit (a zero quaternion means no data)."""
+    valid: the quaternion was close to unit (a zero quaternion means no data). Read-only by
+    convention, not frozen: a frozen dataclass's ``__init__`` is a quarter of the parse time."""
 
     position_m: np.ndarray
     orientation_wxyz: np.ndarray
@@ -85,9 +86,10 @@ class HydraController:
         return bool(self.buttons & BUTTONS[name])
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(slots=True, eq=False)
 class HydraReport:
-    """One 52-byte motion report: sequence counter, host arrival time, both controllers."""
+    """One 52-byte motion report: sequence counter, host arrival time, both controllers (read-only,
+    not frozen, as :class:`HydraController`)."""
 
     sequence: int
     t_s: float
@@ -152,13 +154,13 @@ class HydraParser:
 
     def _controller(self, v) -> HydraController:
         px, py, pz, qw, qx, qy, qz, buttons, jx, jy, trig = v
-        native_q = (qw / 32768.0, qx / 32768.0, qy / 32768.0, qz / 32768.0)
-        norm = math.sqrt(sum(c * c for c in native_q))
-        valid = abs(norm - 1.0) < 0.1
-        q = (native_q[0], native_q[1], -native_q[2], -native_q[3]) if valid else (1.0, 0.0, 0.0, 0.0)
-        return HydraController(self.frame.position_m((px, py, pz)), self.frame.orientation_wxyz(q),
-                               (px, py, pz), native_q, buttons & 0x7F, (jx / 32768.0, jy / 32768.0),
-                               trig / 255.0, valid)
+        w, x, y, z = native_q = (qw / 32768.0, qx / 32768.0, qy / 32768.0, qz / 32768.0)
+        valid = abs(math.sqrt(w * w + x * x + y * y + z * z) - 1.0) < 0.1
+        q = (w, x, -y, -z) if valid else (1.0, 0.0, 0.0, 0.0)
+        pos = (px, py, pz)
+        frame = self.frame
+        return HydraController(frame.position_m(pos), frame.orientation_wxyz(q), pos, native_q, buttons & 0x7F,
+                               (jx / 32768.0, jy / 32768.0), trig / 255.0, valid)
 
 
 @dataclass

@@ -163,15 +163,24 @@ def parse_station_state(reply: bytes, preamble: bytes = b"LY") -> tuple[int, int
 
 
 class _Layout:
+    """One station's output list: its struct and where each item's values sit in the unpacked tuple."""
+
     def __init__(self, items: tuple[int, ...]) -> None:
         self.items = items
         self.size = payload_length(items)
         self.length = HEADER_LEN + self.size
         self.struct = struct.Struct("<" + "".join(ITEMS[i][2] for i in items))
-        self.kinds = []
+        where: dict[str, int | slice] = {}
+        k = 0
         for i in items:
             kind = ITEMS[i][0]
-            self.kinds.append((kind, {"pos": 3, "euler": 3, "quat": 4}.get(kind, 1)))
+            n = {"pos": 3, "euler": 3, "quat": 4}.get(kind, 1)
+            where[kind] = slice(k, k + n) if n > 1 else k
+            k += n
+        self.text = [(where[kind], want) for kind, want in (("space", b" "), ("crlf", b"\r\n")) if kind in where]
+        self.floats = [where[kind] for kind in ("pos", "quat", "euler") if kind in where]
+        self.pos, self.quat, self.euler = where["pos"], where.get("quat"), where.get("euler")
+        self.time, self.frame, self.stylus = where.get("time"), where.get("frame"), where.get("stylus")
 
 
 class LibertyParser(StreamParser):
@@ -184,6 +193,7 @@ class LibertyParser(StreamParser):
         self._pre = config.preamble
         self._layouts = {s: _Layout(config.items_of(s)) for s in config.stations}
         self.max_record_len = max(lay.length for lay in self._layouts.values())
+        self.min_record_len = min(lay.length for lay in self._layouts.values())
         self._pos_limit = MAX_POSITION_CM * _UNIT_PER_CM[config.unit]
 
     def _hunt(self, buf: bytearray, i: int) -> int:
@@ -213,60 +223,40 @@ class LibertyParser(StreamParser):
             return SKIP, 1
         if n < lay.length:
             return NEED_MORE, None
-        raw = bytes(buf[i:i + lay.length])
-        rec = self._decode(raw, lay, t)
+        rec = self._decode(buf, i, lay, t)
         if rec is None:
             return BAD, 1
         return lay.length, rec
 
-    def _decode(self, raw: bytes, lay: _Layout, t: float) -> Record | None:
-        parts = lay.struct.unpack_from(raw, HEADER_LEN)
-        k = 0
-        pos = q = euler = None
-        dev_time = frame = None
-        stylus = 0
-        for kind, count in lay.kinds:
-            if kind == "space":
-                if parts[k] != b" ":
-                    return None
-            elif kind == "crlf":
-                if parts[k] != b"\r\n":
-                    return None
-            elif kind in ("pos", "quat", "euler"):
-                vals = parts[k:k + count]
-                for v in vals:
-                    if not math.isfinite(v):
-                        return None
-                if kind == "pos":
-                    pos = vals
-                elif kind == "quat":
-                    q = vals
-                else:
-                    euler = vals
-            elif kind == "time":
-                dev_time = parts[k] / 1000.0
-            elif kind == "frame":
-                frame = parts[k]
-            elif kind == "stylus":
-                stylus = parts[k]
-            k += count
-        lim = self._pos_limit
-        if not all(-lim <= c <= lim for c in pos):  # type: ignore[union-attr]
-            return None
-        if q is not None:
-            norm = math.sqrt(sum(c * c for c in q))
-            if abs(norm - 1.0) > 0.01:
+    def _decode(self, buf: bytearray, i: int, lay: _Layout, t: float) -> Record | None:
+        v = lay.struct.unpack_from(buf, i + HEADER_LEN)
+        for k, want in lay.text:
+            if v[k] != want:
                 return None
-            native_q, native = q, q
+        for k in lay.floats:
+            if not math.isfinite(sum(v[k])):  # float32 sums cannot overflow: inf or nan means one was
+                return None
+        pos = v[lay.pos]
+        lim = self._pos_limit
+        if not (-lim <= pos[0] <= lim and -lim <= pos[1] <= lim and -lim <= pos[2] <= lim):
+            return None
+        if lay.quat is not None:
+            native = native_q = v[lay.quat]
+            w, x, y, z = native_q
+            if abs(math.sqrt(w * w + x * x + y * y + z * z) - 1.0) > 0.01:
+                return None
         else:
-            az, el, roll = euler  # type: ignore[misc]
+            native = az, el, roll = v[lay.euler]
             if not (abs(az) <= 180.5 and abs(el) <= 90.5 and abs(roll) <= 180.5):
                 return None
-            native_q, native = quat_wxyz_from_azelroll_deg(az, el, roll), euler
-        err = raw[4]
-        return Record(raw[2], t, self.frame.position_m(pos), self.frame.orientation_wxyz(native_q),
-                      tuple(pos), tuple(native), 0 if err in (0, 0x20) else err, int(stylus),  # type: ignore
-                      dev_time, frame, raw if self.keep_raw else None)
+            native_q = quat_wxyz_from_azelroll_deg(az, el, roll)
+        err = buf[i + 4]
+        frame = self.frame
+        return Record(buf[i + 2], t, frame.position_m(pos), frame.orientation_wxyz(native_q), pos, native,
+                      0 if err in (0, 0x20) else err, 0 if lay.stylus is None else v[lay.stylus],
+                      None if lay.time is None else v[lay.time] / 1000.0,
+                      None if lay.frame is None else v[lay.frame],
+                      bytes(buf[i:i + lay.length]) if self.keep_raw else None)
 
 
 # --- startup ------------------------------------------------------------------------------------
