@@ -74,7 +74,7 @@ def _discover(pattern: str) -> list[str]:
 
 PURE_PATTERNS = [
     "transforms", "skeleton", "joints", "calibration", "sensors", "solvers.*", "recording.*",
-    "mocap.*", "evaluation.metrics", "evaluate", "bvh_writer", "wire.*", "devices.*",
+    "mocap.*", "evaluation.metrics", "evaluate", "bvh_writer", "wire.*", "devices.*", "daemon.pacing",
 ]
 IMPURE = {"avatar_server.devices.transport", "avatar_server.devices.hid_transport", "avatar_server.devices.cli"}
 """The thin I/O layers that live beside the pure device parsers (threads, ports, a clock)."""

@@ -5,8 +5,8 @@ Each tick (docs/config.md, [tick]): copy the newest sample of every sensor
 call and encode every avatar's pose once (on one worker thread, so sockets keep being
 served while numpy runs), then give the :class:`Tick` to the broadcaster. With policy
 "input" a tick starts as soon as new samples arrived, at most ``rate_hz`` times a
-second; with "fixed" it runs on a ``rate_hz`` clock. A tick that cannot start on time
-because the previous solve overran is skipped, never queued.
+second on average (:mod:`.pacing`); with "fixed" it runs on a ``rate_hz`` clock. A tick
+that cannot start on time because the previous solve overran is skipped, never queued.
 
 Control actions (context, calibrate, reload) change solver or encoder state, so they
 run on the loop's thread between solves: :meth:`SolveLoop.control`.
@@ -26,6 +26,7 @@ from .broadcast import AvatarFrame, Broadcaster, Tick
 from .codec import encode_solved, new_encoder
 from .config import TickConfig
 from .metrics import Metrics
+from .pacing import TickPacer
 from .scene import Avatar, GroupInput, Scene, SolvedAvatar
 
 log = logging.getLogger("avatar_server.daemon.loop")
@@ -121,14 +122,15 @@ class SolveLoop:
     async def run(self) -> None:
         period = 1.0 / self.cfg.rate_hz
         next_start = self.clock()
+        pacer = TickPacer(self.cfg.rate_hz)
         while True:
             if self.cfg.policy == "input":
                 await self._input.wait()
                 self._input.clear()
-                wait = next_start - self.clock()
+                wait = pacer.wait_s(self.clock())
                 if wait > 0:
                     await asyncio.sleep(wait)
-                next_start = self.clock() + period
+                pacer.started(self.clock())
             else:
                 wait = next_start - self.clock()
                 if wait > 0:
