@@ -8,7 +8,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
+import sys
 import time
+import tty
 from dataclasses import replace
 from pathlib import Path
 
@@ -301,6 +304,59 @@ def test_hid_link_watchdog_and_reconnect_after_unplug():
 
     link = asyncio.run(main())
     assert LOST in states and link.stats.connects == 2 and link.stats.losses == 1
+
+
+def test_a_posix_port_is_read_whole_in_one_call_and_a_vanished_one_is_an_error():
+    serial = pytest.importorskip("serial")
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    port = serial.Serial(os.ttyname(slave), 115200, timeout=0.05)
+    try:
+        link = SerialLink(port.port, 115200, fastrak.FastrakParser, fastrak.startup_steps, lambda r: None)
+        assert link._read(port) == b""  # nothing there: the read timeout
+        record = fastrak.encode_record(1, (2, 11, 1), (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), binary=True)
+        os.write(master, record * 3)
+        time.sleep(0.02)
+        assert link._read(port) == record * 3  # everything the port held, in one chunk
+        os.close(master)
+        os.close(slave)
+        slave = None
+        with pytest.raises(OSError):
+            link._read(port)  # readable but empty (or EIO): the device went away
+    finally:
+        port.close()
+        if slave is not None:
+            os.close(master)
+            os.close(slave)
+
+
+def test_device_sources_shorten_the_gil_switch_interval_while_they_run():
+    from avatar_server.daemon import devices as daemon_devices
+
+    cfg = config_from_dict({"avatar": [{"name": "x", "source": {"devices": [
+        {"kind": "fastrak", "port": "/dev/null/none",
+         "stations": {"1": "head", "2": "pelvis", "3": "left_hand", "4": "right_hand"}}]}}]}).avatars[0].source
+    before = sys.getswitchinterval()
+    seen = []
+
+    async def main():
+        a = DeviceSource("a", cfg, lambda s, r: None)
+        b = DeviceSource("b", cfg, lambda s, r: None)
+        ta, tb = asyncio.create_task(a.run()), asyncio.create_task(b.run())
+        await asyncio.sleep(0.05)
+        seen.append(sys.getswitchinterval())
+        ta.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await ta
+        seen.append(sys.getswitchinterval())  # b still runs
+        tb.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await tb
+        seen.append(sys.getswitchinterval())
+
+    asyncio.run(main())
+    short = min(before, daemon_devices.SWITCH_INTERVAL_S)
+    assert seen == [short, short, before]
 
 
 def test_device_source_gives_one_avatar_samples_from_a_hydra_and_a_fastrak():

@@ -15,7 +15,9 @@ affected chains hold their pose) and the frame's valid bits say so; the sample i
 repeated every ``STALE_REFRESH_S`` while the device stays lost, so clients that join
 meanwhile also get a frame. ``on_event(EventKind.SOURCE_LOST, role)`` is called per
 sensor; ``SOURCE_BACK`` when the device streams again. Other devices and avatars are
-untouched: each link is its own task and never raises.
+untouched: each link is its own task and never raises. While any device source runs, the
+GIL switch interval is :data:`SWITCH_INTERVAL_S` (records reach the parser without waiting
+milliseconds for the solve thread).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import sys
 import time
 from collections.abc import Callable
 
@@ -42,6 +45,11 @@ log = logging.getLogger("avatar_server.daemon.devices")
 
 STALE_REFRESH_S = 0.5
 EventSink = Callable[[EventKind, Role], None]
+SWITCH_INTERVAL_S = 0.0005
+"""The interpreter's GIL switch interval while device sources run (CPython's default is 5 ms).
+The solve runs Python on a worker thread; a device's reader thread and the event loop win
+the GIL back from it after every system call, waiting up to this long each time, so at 5 ms
+a record could wait several of them on its way to the parser."""
 
 _HEMI_VECTOR = {"forward": (1.0, 0.0, 0.0), "aft": (-1.0, 0.0, 0.0), "right": (0.0, 1.0, 0.0),
                 "left": (0.0, -1.0, 0.0), "lower": (0.0, 0.0, 1.0), "upper": (0.0, 0.0, -1.0)}
@@ -218,17 +226,41 @@ class DeviceSource:
         log.info("devices started", extra={"avatar": self.name, "devices": [d.cfg.label for d in self.devices]})
         tasks = [asyncio.create_task(d.link.run(), name=f"device-{d.cfg.label}") for d in self.devices]
         try:
-            while True:
-                await asyncio.sleep(STALE_REFRESH_S)
-                for d in self.devices:
-                    if d.lost:
-                        self._mark_stale(d)
-                for t in tasks:
-                    if t.done() and not t.cancelled() and t.exception() is not None:
-                        log.error("device link crashed", exc_info=t.exception(), extra={"avatar": self.name})
+            with _short_gil_switch():
+                await self._watch(tasks)
         finally:
             for t in tasks:
                 t.cancel()
             for t in tasks:
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await t
+
+    async def _watch(self, tasks: list[asyncio.Task]) -> None:
+        while True:
+            await asyncio.sleep(STALE_REFRESH_S)
+            for d in self.devices:
+                if d.lost:
+                    self._mark_stale(d)
+            for t in tasks:
+                if t.done() and not t.cancelled() and t.exception() is not None:
+                    log.error("device link crashed", exc_info=t.exception(), extra={"avatar": self.name})
+
+
+_switch_users = 0
+_switch_saved_s = 0.0
+
+
+@contextlib.contextmanager
+def _short_gil_switch():
+    """:data:`SWITCH_INTERVAL_S` while any device source runs; the interpreter's own value after."""
+    global _switch_users, _switch_saved_s
+    if _switch_users == 0:
+        _switch_saved_s = sys.getswitchinterval()
+        sys.setswitchinterval(min(_switch_saved_s, SWITCH_INTERVAL_S))
+    _switch_users += 1
+    try:
+        yield
+    finally:
+        _switch_users -= 1
+        if _switch_users == 0:
+            sys.setswitchinterval(_switch_saved_s)

@@ -379,6 +379,11 @@ class FilterCounters:
     reacquired: int = 0
 
 
+def _norm(v: np.ndarray) -> float:
+    """np.linalg.norm of a 1-D vector (the same dot product and square root), without its overhead."""
+    return math.sqrt(v.dot(v))
+
+
 class MagneticFilter:
     """Hemisphere-flip correction and an impossible-jump flag for one sensor (pure, per sample).
 
@@ -425,19 +430,19 @@ class MagneticFilter:
                 self.sign = sign
         elif self._last is not None:
             a = self.sign * rel
-            if np.linalg.norm(-a - self._last) < np.linalg.norm(a - self._last):
+            if _norm(-a - self._last) < _norm(a - self._last):
                 self.sign = -self.sign
                 self.counters.flips += 1
         p = self.sign * rel
         if self._last is None:
             self._last, self._last_t = p, t_s
             return p + self.center, True
-        if np.linalg.norm(p - self._last) <= self._bound(t_s - self._last_t):
+        if _norm(p - self._last) <= self._bound(t_s - self._last_t):
             self._last, self._last_t = p, t_s
             self._pending.clear()
             return p + self.center, True
         self.counters.jumps += 1
-        if self._pending and np.linalg.norm(p - self._pending[-1][1]) > self._bound(t_s - self._pending[-1][0]):
+        if self._pending and _norm(p - self._pending[-1][1]) > self._bound(t_s - self._pending[-1][0]):
             self._pending.clear()
         self._pending.append((t_s, p))
         if len(self._pending) >= self.reacquire:
@@ -467,6 +472,9 @@ class SampleFilter:
         if f is None:
             f = self.filters[key] = MagneticFilter(**self._kwargs)
         p, ok = f.apply(sample.t_s, sample.position_m)
+        if type(sample) is SensorSample:  # the daemon's case: cheaper than dataclasses.replace
+            return SensorSample(sample.role, p, sample.orientation_wxyz, sample.t_s, ok, sample.grip,
+                                sample.sensor_id)
         return replace(sample, position_m=p, valid=ok)
 
     def apply_all(self, samples: Iterable) -> list:

@@ -34,6 +34,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
+import select
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -320,6 +322,22 @@ class DeviceLink:
         return out
 
 
+def _read_fd(fd: int) -> bytes:
+    """What a readable port holds, waiting up to READ_TIMEOUT_S: two system calls where pyserial's
+    read(1), in_waiting, read(n) take five. Each one lets the GIL go and must win it back from
+    the solve thread, so fewer calls mean a record reaches the parser sooner."""
+    ready, _, _ = select.select([fd], [], [], READ_TIMEOUT_S)
+    if not ready:
+        return b""
+    try:
+        data = os.read(fd, 4096)
+    except BlockingIOError:
+        return b""
+    if not data:  # pyserial's rule: readable but empty is a device that went away
+        raise OSError("the port reports data but returns none (unplugged?)")
+    return data
+
+
 def _serial_module():
     import serial  # pyserial; a hard dependency, imported here so the pure package never needs it
 
@@ -360,6 +378,8 @@ class SerialLink(DeviceLink):
         return opener(self.port, **kwargs)
 
     def _read(self, handle: Any) -> bytes:
+        if os.name == "posix" and type(handle) is _serial_module().Serial:  # not a wrapper, not a URL
+            return _read_fd(handle.fd)  # wait, then take what the port holds in one call
         first = handle.read(1)  # blocks up to READ_TIMEOUT_S
         if not first:
             return b""
