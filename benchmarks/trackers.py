@@ -2,7 +2,7 @@
 and the latency from a record's last byte to the solved frame handed to the broadcaster.
 
     python benchmarks/trackers.py [--records 20000] [--chunk 64] [--repeat 5]
-                                  [--latency-s 10] [--solvers paper,natural] [--rate-hz 120]
+                                  [--latency-s 10] [--solvers paper,natural] [--rate-hz 120] [--record-hz 120]
 
 Streams of valid records (four sensors, changing poses) are built with the protocol
 encoders, then fed to a fresh parser in ``--chunk``-byte reads (a typical serial read);
@@ -20,10 +20,13 @@ moment the emulator's write of the frame's newest record returned (its last byte
 the pty): *transport* = until the reader thread's read of it returned; *parse* = until the
 parser on the event loop had the record (the hop to the loop and the parse); *to solve* =
 until the worker thread started the solve (filter, sample sink, waking the loop, snapshot,
-hand-off), without *in-flight*: the wait for a solve that was still running when the sample
-arrived (the loop skips, never queues, so at most one); *solve* = the worker's solve and
-encode; *publish* = back on the loop and handed to the broadcaster. *total* is all of it;
-*added* = total - solve - in-flight: what the device path and the loop add around solving.
+hand-off); *solve* = the worker's solve and encode; *publish* = back on the loop and handed
+to the broadcaster; *total* = their sum. *in-flight* = how much of the time before the solve
+the worker was still busy with an older solve (the loop skips, never queues, so at most
+one): solver time, which the first three stages overlap. *added* = total - solve -
+in-flight: what the device path and the loop add around solving. ``--record-hz`` below the
+FASTRAK's 120 leaves the worker idle between records (where a solve takes longer than a
+record period, nearly every record otherwise meets a solve in flight).
 """
 
 from __future__ import annotations
@@ -109,7 +112,7 @@ REC_PATH = Path(__file__).resolve().parent.parent / "recordings" / "cmu_75_17_si
 ORIGIN = (0.0, 2.2, 0.0)
 
 
-def _emulate(conn) -> None:
+def _emulate(conn, record_hz: float) -> None:
     """Child process: a FASTRAK emulator on a pty; sends the port, then (when told to stop) the
     monotonic time at which each record's write returned (CLOCK_MONOTONIC is system-wide)."""
     from avatar_server.devices.common import transmitter_frame
@@ -123,17 +126,17 @@ def _emulate(conn) -> None:
             if self._send(data):
                 written.append(time.monotonic())
 
-    emu = Emu(RecordingSource(read_recording(REC_PATH)), transmitter_frame(origin_m=ORIGIN)).start()
+    emu = Emu(RecordingSource(read_recording(REC_PATH)), transmitter_frame(origin_m=ORIGIN), rate_hz=record_hz).start()
     conn.send(emu.port)
     conn.recv()
     emu.close()
     conn.send(np.array(written))
 
 
-STAGES = ("transport", "parse", "to solve", "in-flight", "solve", "publish", "total", "added")
+STAGES = ("transport", "parse", "to solve", "solve", "publish", "total", "in-flight", "added")
 
 
-def bench_latency(seconds: float, solver: str, rate_hz: float) -> dict[str, np.ndarray]:
+def bench_latency(seconds: float, solver: str, rate_hz: float, record_hz: float = 120.0) -> dict[str, np.ndarray]:
     """Per solved frame, the stages of :data:`STAGES` in ms (see the module docstring)."""
     import asyncio
     import multiprocessing
@@ -144,7 +147,7 @@ def bench_latency(seconds: float, solver: str, rate_hz: float) -> dict[str, np.n
 
     ctx = multiprocessing.get_context("spawn")
     conn, child_conn = ctx.Pipe()
-    child = ctx.Process(target=_emulate, args=(child_conn,), daemon=True)
+    child = ctx.Process(target=_emulate, args=(child_conn, record_hz), daemon=True)
     child.start()
     port = conn.recv()
     cfg = config_from_dict({
@@ -152,28 +155,20 @@ def bench_latency(seconds: float, solver: str, rate_hz: float) -> dict[str, np.n
         "avatar": [{"name": "bench", "solver": solver, "source": {"calibration": str(REC_PATH), "devices": [{
             "kind": "fastrak", "port": port, "origin_m": list(ORIGIN), "startup_time_scale": 0.05,
             "stations": {"1": "head", "2": "pelvis", "3": "left_hand", "4": "right_hand"}}]}}]}, None)
-    parsed: dict[float, float] = {}  # chunk arrival t (the records' t_s) -> parser done
-    sunk: dict[float, float] = {}  # newest sample t_s of a batch -> it reached the sink
+    parsed: dict[float, float] = {}  # a record's t_s (its first byte's chunk) -> the parser gave it
     solves: list[tuple[float, float]] = []
     published: list[tuple[float, float, int]] = []  # (newest sample t_s, handed to the broadcaster, solve index)
     feed = StreamParser.feed
 
     def timed_feed(self, data, t_arrival_s):
         out = feed(self, data, t_arrival_s)
-        if out:
-            parsed.setdefault(t_arrival_s, time.monotonic())
+        now = time.monotonic()
+        for r in out:
+            parsed.setdefault(r.t_s, now)
         return out
 
     async def main():
         async with running(cfg) as srv:
-            src = next(iter(srv.device_sources.values()))
-            deliver = src.deliver
-
-            def timed_deliver(samples, raws):
-                deliver(samples, raws)
-                sunk.setdefault(max(s.t_s for s in samples), time.monotonic())
-
-            src.deliver = timed_deliver
             solve = srv.loop._solve_and_encode
 
             def timed_solve(inputs):
@@ -198,15 +193,14 @@ def bench_latency(seconds: float, solver: str, rate_hz: float) -> dict[str, np.n
     rows: dict[str, list[float]] = {k: [] for k in STAGES}
     for t_sample, t_pub, k in published[10:]:  # skip the start (connect, first solves)
         w = int(np.searchsorted(written, t_sample, side="right")) - 1
-        if w < 0 or t_sample not in parsed or t_sample not in sunk or k < 1:
+        if w < 0 or t_sample not in parsed or k < 1:
             continue
         s0, s1 = solves[k]
-        in_flight = max(0.0, solves[k - 1][1] - sunk[t_sample])
+        in_flight = max(0.0, solves[k - 1][1] - written[w])
         total = t_pub - written[w]
         for name, v in (("transport", t_sample - written[w]), ("parse", parsed[t_sample] - t_sample),
-                        ("to solve", s0 - parsed[t_sample] - in_flight), ("in-flight", in_flight),
-                        ("solve", s1 - s0), ("publish", t_pub - s1), ("total", total),
-                        ("added", total - (s1 - s0) - in_flight)):
+                        ("to solve", s0 - parsed[t_sample]), ("solve", s1 - s0), ("publish", t_pub - s1),
+                        ("total", total), ("in-flight", in_flight), ("added", total - (s1 - s0) - in_flight)):
             rows[name].append(v)
     return {k: np.array(v) * 1e3 for k, v in rows.items()}
 
@@ -219,6 +213,9 @@ def main() -> None:
     ap.add_argument("--latency-s", type=float, default=10.0, help="seconds of latency per solver (0: skip)")
     ap.add_argument("--solvers", default="paper,natural")
     ap.add_argument("--rate-hz", type=float, default=120.0, help="the daemon's tick rate cap (its default: 120)")
+    ap.add_argument("--record-hz", type=float, default=120.0,
+                    help="the emulated FASTRAK's records per second (the device: 120); lower leaves the solver idle "
+                         "between records, to see the device path without solves in flight")
     args = ap.parse_args()
     n = args.records
     rows = []
@@ -234,9 +231,10 @@ def main() -> None:
     if args.latency_s <= 0:
         return
     for solver in args.solvers.split(","):
-        lat = bench_latency(args.latency_s, solver, args.rate_hz)
+        lat = bench_latency(args.latency_s, solver, args.rate_hz, args.record_hz)
         print(f"\nrecord last byte -> frame handed to the broadcaster ({solver} solver, FASTRAK in a child "
-              f"process on a pty, tick rate {args.rate_hz:g} Hz, {len(lat['total'])} frames)")
+              f"process on a pty at {args.record_hz:g} records/s, tick rate {args.rate_hz:g} Hz, "
+              f"{len(lat['total'])} frames)")
         print(f"{'ms':<14} {'p50':>8} {'p90':>8} {'p99':>8} {'max':>8}")
         for name, v in lat.items():
             if len(v):
