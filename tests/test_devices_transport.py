@@ -306,28 +306,33 @@ def test_hid_link_watchdog_and_reconnect_after_unplug():
     assert LOST in states and link.stats.connects == 2 and link.stats.losses == 1
 
 
-def test_a_posix_port_is_read_whole_in_one_call_and_a_vanished_one_is_an_error():
-    serial = pytest.importorskip("serial")
+def test_the_event_loop_watches_a_posix_port_and_a_vanished_one_is_a_loss():
+    pytest.importorskip("serial")
     master, slave = os.openpty()
     tty.setraw(slave)
-    port = serial.Serial(os.ttyname(slave), 115200, timeout=0.05)
+    out, states = [], []
+    record = fastrak.encode_record(1, (2, 11, 1), (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), binary=True)
+
+    async def main():
+        link = SerialLink(os.ttyname(slave), 115200, fastrak.FastrakParser, lambda attempt: [], out.extend,
+                          lambda state, why: states.append(state), watchdog_s=5.0)
+        async with running_link(link):
+            await until(lambda: link.state == STREAMING, 2.0)
+            assert link._thread is None and link._reader_fd is not None  # no reader thread
+            os.write(master, record * 3)
+            await until(lambda: len(out) == 3, 2.0)
+            os.close(master)  # the device goes away: the port turns readable with nothing (or EIO)
+            await until(lambda: link.stats.losses == 1, 2.0)
+        return link
+
     try:
-        link = SerialLink(port.port, 115200, fastrak.FastrakParser, fastrak.startup_steps, lambda r: None)
-        assert link._read(port) == b""  # nothing there: the read timeout
-        record = fastrak.encode_record(1, (2, 11, 1), (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), binary=True)
-        os.write(master, record * 3)
-        time.sleep(0.02)
-        assert link._read(port) == record * 3  # everything the port held, in one chunk
-        os.close(master)
-        os.close(slave)
-        slave = None
-        with pytest.raises(OSError):
-            link._read(port)  # readable but empty (or EIO): the device went away
+        link = asyncio.run(main())
     finally:
-        port.close()
-        if slave is not None:
+        os.close(slave)
+        with contextlib.suppress(OSError):
             os.close(master)
-            os.close(slave)
+    assert [r.raw for r in out] == [None] * 3 and len({r.t_s for r in out}) == 1  # one chunk, one stamp
+    assert LOST in states and link.stats.records == 3
 
 
 def test_device_sources_shorten_the_gil_switch_interval_while_they_run():

@@ -9,11 +9,14 @@ A link owns one device and runs forever (``await link.run()``; cancel the task o
        |          v (fails: DeviceError, OSError)              |
        +---- backoff (first_s, doubling, at most max_s) <------+
 
-* **Reader thread.** One thread per open port blocks in ``read`` (GIL released), stamps
-  each chunk with ``time.monotonic()`` right after the read returns, and hands
-  ``(bytes, t)`` to the event loop with ``loop.call_soon_threadsafe`` (docs/style.md
-  section 9). The loop thread feeds the pure parser; records carry the arrival time of
-  the chunk that held their first byte (the parsers' rule).
+* **Reading.** A POSIX serial port is watched by the event loop (``add_reader`` on its
+  descriptor): each time it turns readable the loop reads what it holds, stamps the chunk
+  with ``time.monotonic()`` and feeds the pure parser at once, with no thread hand-off
+  (which costs a wake-up, and the GIL won back, per chunk). Other handles (pyserial URLs,
+  wrappers, hidapi) get one reader thread that blocks in ``read`` (GIL released), stamps
+  each chunk right after the read returns and hands ``(bytes, t)`` to the loop with
+  ``loop.call_soon_threadsafe`` (docs/style.md section 9). Records carry the arrival time
+  of the chunk that held their first byte (the parsers' rule).
 * **Startup.** The driver's :class:`~.common.Step` list (``startup_steps(config,
   attempt)``) is executed on the loop: RTS (best effort: a pty has none), flush, write,
   read a fixed-length reply and check it, or wait. ``time_scale`` shrinks every wait
@@ -35,7 +38,6 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
-import select
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -98,7 +100,8 @@ class DeviceLink:
     Subclasses implement ``_open()`` (blocking, run in a thread; returns the handle),
     ``_read(handle) -> bytes`` (blocking, in the reader thread, returns b"" on a timeout),
     ``_close(handle)`` and ``async _startup(attempt)``; ``_make_parser()`` gives a fresh
-    parser per connection (``feed(data, t) -> list``).
+    parser per connection (``feed(data, t) -> list``). ``_fileno(handle)``, when it gives a
+    non-blocking descriptor, has the event loop read it instead of a thread calling ``_read``.
     """
 
     def __init__(self, name: str, on_records: RecordsCallback, on_state: StateCallback | None = None, *,
@@ -115,6 +118,7 @@ class DeviceLink:
         self.parser: Any = None
         self._handle: Any = None
         self._thread: threading.Thread | None = None
+        self._reader_fd: int | None = None
         self._stop_reader = threading.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._streaming = False
@@ -133,6 +137,10 @@ class DeviceLink:
 
     def _read(self, handle: Any) -> bytes:
         raise NotImplementedError
+
+    def _fileno(self, handle: Any) -> int | None:
+        """A descriptor the event loop can watch instead of a reader thread (None: use ``_read``)."""
+        return None
 
     def _close(self, handle: Any) -> None:
         raise NotImplementedError
@@ -210,10 +218,15 @@ class DeviceLink:
         self.parser = self._make_parser()
         self._handle = await asyncio.to_thread(self._open)
         self._generation += 1
-        self._stop_reader.clear()
-        self._thread = threading.Thread(target=self._reader, args=(self._handle, self._generation),
-                                        name=f"{self.name}-reader", daemon=True)
-        self._thread.start()
+        fd = self._fileno(self._handle)
+        if fd is not None:  # the event loop watches the port itself: no thread to hand each chunk over
+            self._loop.add_reader(fd, self._on_readable, fd, self._generation)
+            self._reader_fd = fd
+        else:
+            self._stop_reader.clear()
+            self._thread = threading.Thread(target=self._reader, args=(self._handle, self._generation),
+                                            name=f"{self.name}-reader", daemon=True)
+            self._thread.start()
         await self._startup(attempt)
         self._raise_read_error()
         leftover = bytes(self._reply)
@@ -238,6 +251,7 @@ class DeviceLink:
 
     async def _teardown(self) -> None:
         self._streaming = False
+        self._remove_reader()
         self._stop_reader.set()
         t, self._thread = self._thread, None
         if t is not None:
@@ -267,6 +281,27 @@ class DeviceLink:
                     loop.call_soon_threadsafe(self._on_chunk, generation, data, t)
                 except RuntimeError:  # the loop is closed
                     return
+
+    def _on_readable(self, fd: int, generation: int) -> None:
+        """The loop's reader callback for a port it watches: what the port holds, stamped now."""
+        try:
+            data = os.read(fd, 4096)
+        except BlockingIOError:
+            return
+        except OSError as e:
+            self._remove_reader()
+            self._on_error(generation, e)
+            return
+        if not data:  # pyserial's rule: readable but empty is a device that went away
+            self._remove_reader()
+            self._on_error(generation, OSError("the port reports data but returns none (unplugged?)"))
+            return
+        self._on_chunk(generation, data, time.monotonic())
+
+    def _remove_reader(self) -> None:
+        fd, self._reader_fd = self._reader_fd, None
+        if fd is not None and self._loop is not None:
+            self._loop.remove_reader(fd)
 
     def _on_error(self, generation: int, e: BaseException) -> None:
         if generation == self._generation:
@@ -322,22 +357,6 @@ class DeviceLink:
         return out
 
 
-def _read_fd(fd: int) -> bytes:
-    """What a readable port holds, waiting up to READ_TIMEOUT_S: two system calls where pyserial's
-    read(1), in_waiting, read(n) take five. Each one lets the GIL go and must win it back from
-    the solve thread, so fewer calls mean a record reaches the parser sooner."""
-    ready, _, _ = select.select([fd], [], [], READ_TIMEOUT_S)
-    if not ready:
-        return b""
-    try:
-        data = os.read(fd, 4096)
-    except BlockingIOError:
-        return b""
-    if not data:  # pyserial's rule: readable but empty is a device that went away
-        raise OSError("the port reports data but returns none (unplugged?)")
-    return data
-
-
 def _serial_module():
     import serial  # pyserial; a hard dependency, imported here so the pure package never needs it
 
@@ -377,9 +396,12 @@ class SerialLink(DeviceLink):
             kwargs["exclusive"] = True  # a second daemon on the same port fails to open instead of stealing bytes
         return opener(self.port, **kwargs)
 
-    def _read(self, handle: Any) -> bytes:
+    def _fileno(self, handle: Any) -> int | None:
         if os.name == "posix" and type(handle) is _serial_module().Serial:  # not a wrapper, not a URL
-            return _read_fd(handle.fd)  # wait, then take what the port holds in one call
+            return handle.fd
+        return None
+
+    def _read(self, handle: Any) -> bytes:
         first = handle.read(1)  # blocks up to READ_TIMEOUT_S
         if not first:
             return b""
