@@ -127,18 +127,17 @@ class DeviceFrame:
         columns = [qmul(qmul(qw, e), qs) for e in basis]
         object.__setattr__(self, "_qm", tuple(col[r] for r in range(4) for col in columns))
         k = METRES_PER_UNIT[self.unit]
-        object.__setattr__(self, "_m", tuple(tuple(float(v) * k for v in row) for row in w))
-        object.__setattr__(self, "_o", tuple(float(v) for v in o))
+        # metres_per_unit * world_from_device, row by row, then the origin: one flat tuple
+        object.__setattr__(self, "_mo", tuple(float(v) * k for v in w.reshape(9)) + tuple(float(v) for v in o))
 
     def with_unit(self, unit: str) -> DeviceFrame:
         return replace(self, unit=unit)
 
     def position_m(self, p) -> np.ndarray:
         """(3,) our world position, metres, from a native position (device axes and unit)."""
-        (a, b, c), (d, e, f), (g, h, i) = self._m  # type: ignore[attr-defined]
-        o = self._o  # type: ignore[attr-defined]
+        a, b, c, d, e, f, g, h, i, ox, oy, oz = self._mo  # type: ignore[attr-defined]
         x, y, z = p
-        return np.array((a * x + b * y + c * z + o[0], d * x + e * y + f * z + o[1], g * x + h * y + i * z + o[2]))
+        return np.array((a * x + b * y + c * z + ox, d * x + e * y + f * z + oy, g * x + h * y + i * z + oz))
 
     def orientation_wxyz(self, q: Quat) -> np.ndarray:
         """(4,) unit world_from_sensor (w, x, y, z) from device_from_receiver (w, x, y, z), normalised."""
@@ -311,7 +310,7 @@ class StreamParser:
         self._chunks.append((self._base + len(buf), float(t_arrival_s)))
         buf += data
         out: list[Record] = []
-        hunt, at, time_at, base = self._hunt, self._at, self._time_at, self._base
+        hunt, at, time_at, base, chunks = self._hunt, self._at, self._time_at, self._base, self._chunks
         n = len(buf)
         i = 0
         while i < n:
@@ -321,7 +320,7 @@ class StreamParser:
                 i = j
                 if i >= n:
                     break
-            code, value = at(buf, i, time_at(base + i))
+            code, value = at(buf, i, chunks[0][1] if len(chunks) == 1 else time_at(base + i))
             if code > 0:
                 out.append(value)  # type: ignore[arg-type]
                 self.records += 1
