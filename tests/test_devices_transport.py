@@ -8,7 +8,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
+import sys
 import time
+import tty
 from dataclasses import replace
 from pathlib import Path
 
@@ -301,6 +304,64 @@ def test_hid_link_watchdog_and_reconnect_after_unplug():
 
     link = asyncio.run(main())
     assert LOST in states and link.stats.connects == 2 and link.stats.losses == 1
+
+
+def test_the_event_loop_watches_a_posix_port_and_a_vanished_one_is_a_loss():
+    pytest.importorskip("serial")
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    out, states = [], []
+    record = fastrak.encode_record(1, (2, 11, 1), (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), binary=True)
+
+    async def main():
+        link = SerialLink(os.ttyname(slave), 115200, fastrak.FastrakParser, lambda attempt: [], out.extend,
+                          lambda state, why: states.append(state), watchdog_s=5.0)
+        async with running_link(link):
+            await until(lambda: link.state == STREAMING, 2.0)
+            assert link._thread is None and link._reader_fd is not None  # no reader thread
+            os.write(master, record * 3)
+            await until(lambda: len(out) == 3, 2.0)
+            os.close(master)  # the device goes away: the port turns readable with nothing (or EIO)
+            await until(lambda: link.stats.losses == 1, 2.0)
+        return link
+
+    try:
+        link = asyncio.run(main())
+    finally:
+        os.close(slave)
+        with contextlib.suppress(OSError):
+            os.close(master)
+    assert [r.raw for r in out] == [None] * 3 and len({r.t_s for r in out}) == 1  # one chunk, one stamp
+    assert LOST in states and link.stats.records == 3
+
+
+def test_device_sources_shorten_the_gil_switch_interval_while_they_run():
+    from avatar_server.daemon import devices as daemon_devices
+
+    cfg = config_from_dict({"avatar": [{"name": "x", "source": {"devices": [
+        {"kind": "fastrak", "port": "/dev/null/none",
+         "stations": {"1": "head", "2": "pelvis", "3": "left_hand", "4": "right_hand"}}]}}]}).avatars[0].source
+    before = sys.getswitchinterval()
+    seen = []
+
+    async def main():
+        a = DeviceSource("a", cfg, lambda s, r: None)
+        b = DeviceSource("b", cfg, lambda s, r: None)
+        ta, tb = asyncio.create_task(a.run()), asyncio.create_task(b.run())
+        await asyncio.sleep(0.05)
+        seen.append(sys.getswitchinterval())
+        ta.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await ta
+        seen.append(sys.getswitchinterval())  # b still runs
+        tb.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await tb
+        seen.append(sys.getswitchinterval())
+
+    asyncio.run(main())
+    short = min(before, daemon_devices.SWITCH_INTERVAL_S)
+    assert seen == [short, short, before]
 
 
 def test_device_source_gives_one_avatar_samples_from_a_hydra_and_a_fastrak():

@@ -119,25 +119,34 @@ class DeviceFrame:
         object.__setattr__(self, "world_from_device", w)
         object.__setattr__(self, "receiver_from_sensor", s)
         object.__setattr__(self, "origin_m", o)
-        object.__setattr__(self, "_qw", _quat_of_rotation(w))
-        object.__setattr__(self, "_qs", _quat_of_rotation(s))
+        qw, qs = _quat_of_rotation(w), _quat_of_rotation(s)
+        object.__setattr__(self, "_qw", qw)
+        object.__setattr__(self, "_qs", qs)
+        # qw * q * qs is linear in q: its 4x4 matrix, row by row, so a record costs 16 products
+        basis = ((1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+        columns = [qmul(qmul(qw, e), qs) for e in basis]
+        object.__setattr__(self, "_qm", tuple(col[r] for r in range(4) for col in columns))
         k = METRES_PER_UNIT[self.unit]
-        object.__setattr__(self, "_m", tuple(tuple(float(v) * k for v in row) for row in w))
-        object.__setattr__(self, "_o", tuple(float(v) for v in o))
+        # metres_per_unit * world_from_device, row by row, then the origin: one flat tuple
+        object.__setattr__(self, "_mo", tuple(float(v) * k for v in w.reshape(9)) + tuple(float(v) for v in o))
 
     def with_unit(self, unit: str) -> DeviceFrame:
         return replace(self, unit=unit)
 
     def position_m(self, p) -> np.ndarray:
         """(3,) our world position, metres, from a native position (device axes and unit)."""
-        (a, b, c), (d, e, f), (g, h, i) = self._m  # type: ignore[attr-defined]
-        o = self._o  # type: ignore[attr-defined]
+        a, b, c, d, e, f, g, h, i, ox, oy, oz = self._mo  # type: ignore[attr-defined]
         x, y, z = p
-        return np.array((a * x + b * y + c * z + o[0], d * x + e * y + f * z + o[1], g * x + h * y + i * z + o[2]))
+        return np.array((a * x + b * y + c * z + ox, d * x + e * y + f * z + oy, g * x + h * y + i * z + oz))
 
     def orientation_wxyz(self, q: Quat) -> np.ndarray:
         """(4,) unit world_from_sensor (w, x, y, z) from device_from_receiver (w, x, y, z), normalised."""
-        w, x, y, z = qmul(qmul(self._qw, q), self._qs)  # type: ignore[attr-defined]
+        m00, m01, m02, m03, m10, m11, m12, m13, m20, m21, m22, m23, m30, m31, m32, m33 = self._qm  # type: ignore
+        a, b, c, d = q
+        w = m00 * a + m01 * b + m02 * c + m03 * d
+        x = m10 * a + m11 * b + m12 * c + m13 * d
+        y = m20 * a + m21 * b + m22 * c + m23 * d
+        z = m30 * a + m31 * b + m32 * c + m33 * d
         n = math.sqrt(w * w + x * x + y * y + z * z) or 1.0
         if w < 0:
             n = -n
@@ -167,9 +176,10 @@ def transmitter_frame(origin_m=(0.0, 0.0, 0.0), unit: str = "in", turned_deg: fl
 # --- the parsed record ---------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+@dataclass(slots=True, eq=False)
 class Record:
-    """One sensor reading as parsed, converted to our frame at the edge.
+    """One sensor reading as parsed, converted to our frame at the edge. Read-only by convention,
+    not frozen: a frozen dataclass's ``__init__`` costs a quarter of a parse.
 
     station: the device's station / bird address / controller index (1-based for serial
     devices). t_s: host monotonic time of the arrival of the record's first byte.
@@ -235,6 +245,8 @@ class StreamParser:
     """
 
     max_record_len: int = 1
+    min_record_len: int = 1
+    """The shortest record the parser accepts (subclasses set both from their config)."""
 
     def __init__(self, keep_raw: bool = False) -> None:
         self.keep_raw = keep_raw
@@ -280,6 +292,8 @@ class StreamParser:
 
     def _complete_record_inside(self, buf: bytearray, i: int) -> bool:
         n = len(buf)
+        if n - (i + 1) < self.min_record_len:
+            return False  # no room for one (the usual case: the tail of a read)
         j = self._hunt(buf, i + 1)
         while j < n:
             code, _ = self._at(buf, j, 0.0)
@@ -296,16 +310,17 @@ class StreamParser:
         self._chunks.append((self._base + len(buf), float(t_arrival_s)))
         buf += data
         out: list[Record] = []
+        hunt, at, time_at, base, chunks = self._hunt, self._at, self._time_at, self._base, self._chunks
         n = len(buf)
         i = 0
         while i < n:
-            j = self._hunt(buf, i)
+            j = hunt(buf, i)
             if j > i:
                 self.dropped_bytes += j - i
                 i = j
                 if i >= n:
                     break
-            code, value = self._at(buf, i, self._time_at(self._base + i))
+            code, value = at(buf, i, chunks[0][1] if len(chunks) == 1 else time_at(base + i))
             if code > 0:
                 out.append(value)  # type: ignore[arg-type]
                 self.records += 1
@@ -363,6 +378,11 @@ class FilterCounters:
     reacquired: int = 0
 
 
+def _norm(v: np.ndarray) -> float:
+    """np.linalg.norm of a 1-D vector (the same dot product and square root), without its overhead."""
+    return math.sqrt(v.dot(v))
+
+
 class MagneticFilter:
     """Hemisphere-flip correction and an impossible-jump flag for one sensor (pure, per sample).
 
@@ -409,19 +429,19 @@ class MagneticFilter:
                 self.sign = sign
         elif self._last is not None:
             a = self.sign * rel
-            if np.linalg.norm(-a - self._last) < np.linalg.norm(a - self._last):
+            if _norm(-a - self._last) < _norm(a - self._last):
                 self.sign = -self.sign
                 self.counters.flips += 1
         p = self.sign * rel
         if self._last is None:
             self._last, self._last_t = p, t_s
             return p + self.center, True
-        if np.linalg.norm(p - self._last) <= self._bound(t_s - self._last_t):
+        if _norm(p - self._last) <= self._bound(t_s - self._last_t):
             self._last, self._last_t = p, t_s
             self._pending.clear()
             return p + self.center, True
         self.counters.jumps += 1
-        if self._pending and np.linalg.norm(p - self._pending[-1][1]) > self._bound(t_s - self._pending[-1][0]):
+        if self._pending and _norm(p - self._pending[-1][1]) > self._bound(t_s - self._pending[-1][0]):
             self._pending.clear()
         self._pending.append((t_s, p))
         if len(self._pending) >= self.reacquire:
@@ -451,6 +471,9 @@ class SampleFilter:
         if f is None:
             f = self.filters[key] = MagneticFilter(**self._kwargs)
         p, ok = f.apply(sample.t_s, sample.position_m)
+        if type(sample) is SensorSample:  # the daemon's case: cheaper than dataclasses.replace
+            return SensorSample(sample.role, p, sample.orientation_wxyz, sample.t_s, ok, sample.grip,
+                                sample.sensor_id)
         return replace(sample, position_m=p, valid=ok)
 
     def apply_all(self, samples: Iterable) -> list:
