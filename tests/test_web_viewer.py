@@ -251,9 +251,13 @@ def test_the_replay_control_pauses_seeks_and_plays_the_servers_replay(page, daem
                            timeout=PAGE_TIMEOUT_MS)
     assert page.evaluate("id => avatarViewer.worldPositions(id)", walker)["t_sensor_s"] > resumed["t_sensor_s"]
     r = replay(walker)
-    assert r["paused"] is False and r["rate"] == 2 and r["position_s"] > 2.5
+
+    def moved_on(position_s: float) -> float:  # from the seek at 2.5 s, across a loop's wrap on a slow machine
+        return (position_s - 2.5) % r["duration_s"]
+
+    assert r["paused"] is False and r["rate"] == 2 and 0.05 < moved_on(r["position_s"])
     server = daemon.srv.replay_state(walker)  # the server's own replay agrees
-    assert server.paused is False and server.rate == 2 and server.position_s > 2.5
+    assert server.paused is False and server.rate == 2 and 0.05 < moved_on(server.position_s)
     assert page.errors == []
     save_screenshot(page, tmp_path, "viewer-replay.png")
 
