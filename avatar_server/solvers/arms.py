@@ -76,6 +76,16 @@ class ArmGeometry:
         return off[self.joints[0]], off[self.joints[1]], off[self.joints[2]]
 
     @cached_property
+    def rest_shoulder(self) -> np.ndarray:
+        """The shoulder joint's rest position in vt1's frame."""
+        return sum(self.clavicle_offsets)
+
+    @cached_property
+    def length(self) -> float:
+        """Upper arm plus forearm, m."""
+        return float(np.linalg.norm(self.upper) + np.linalg.norm(self.lower))
+
+    @cached_property
     def paper_frame(self) -> np.ndarray:
         """Columns: the paper's shoulder axes x (forward), y (figure's right), z (down the
         limb) in our shoulder-parent frame."""

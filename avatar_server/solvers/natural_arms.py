@@ -58,7 +58,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..transforms import axis_rotation, frame_from_axes, norm, normalize
+from ..transforms import axis_rotation, cross, frame_from_axes, norm, normalize
 from .arms import ELBOW_SIGN, ArmGeometry, shoulder_position
 from .chains import bone_end, hinge, hinge_angle_for_reach
 
@@ -107,11 +107,11 @@ def _mirror(geom: ArmGeometry) -> np.ndarray:
 
 
 def arm_length(geom: ArmGeometry) -> float:
-    return float(np.linalg.norm(geom.upper) + np.linalg.norm(geom.lower))
+    return geom.length
 
 
 def rest_shoulder_in_vt1(geom: ArmGeometry) -> np.ndarray:
-    return sum(geom.clavicle_offsets)
+    return geom.rest_shoulder
 
 
 @dataclass(frozen=True)
@@ -129,6 +129,15 @@ class ArmRows:
     length: np.ndarray  # (2B,) upper arm + forearm, m
     torso: Torso  # points (2B, K, 3), semi-axes (2B,)
     joints: np.ndarray  # (2, 5): each side's sternoclavicular .. radiocarpal
+
+    def side(self, k: int) -> ArmRows:
+        """The rows of one side (0 left, 1 right) alone."""
+        b = len(self.outward) // 2
+        sel = slice(k * b, (k + 1) * b)
+        t = self.torso
+        return ArmRows(self.upper[sel], self.lower[sel], self.outward[sel], self.mirror[sel],
+                       tuple(o[sel] for o in self.clavicle_offsets), self.rest_shoulder[sel], self.length[sel],
+                       Torso(t.points[sel], t.half_width[sel], t.half_depth[sel]), self.joints[k:k + 1])
 
 
 def arm_rows(skeleton, params: NaturalArmParams, b: int) -> ArmRows:
@@ -163,12 +172,8 @@ def hand_features(geom, vt1_rot: np.ndarray, vt1_pos: np.ndarray, wrist_target: 
     """(B, 3) hand position from the rest shoulder, vt1 frame, left space, in arm lengths:
     columns lateral (+out), height (+up), forward (+Z). geom: an :class:`ArmGeometry` or
     :class:`ArmRows`."""
-    if isinstance(geom, ArmRows):
-        rest, length = geom.rest_shoulder, geom.length[:, None]
-    else:
-        rest, length = rest_shoulder_in_vt1(geom), arm_length(geom)
-    rel = np.einsum("bji,bj->bi", vt1_rot, wrist_target - vt1_pos) - rest
-    return rel * geom.mirror / length
+    rel = np.einsum("bji,bj->bi", vt1_rot, wrist_target - vt1_pos) - geom.rest_shoulder
+    return rel * geom.mirror / np.asarray(geom.length)[..., None]
 
 
 def clavicle_rotation(geom: ArmGeometry, q: np.ndarray, p: NaturalArmParams) -> np.ndarray:
@@ -179,13 +184,6 @@ def clavicle_rotation(geom: ArmGeometry, q: np.ndarray, p: NaturalArmParams) -> 
     prot = np.radians(p.protraction_max_deg) * smoothstep(reach, p.protraction_from, p.protraction_to)
     # left arm: +Z rotation lifts the +X clavicle; -Y rotation swings it forward
     return axis_rotation("y", -geom.outward * prot) @ axis_rotation("z", geom.outward * elev)
-
-
-def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b over (..., 3) (np.cross costs ~10x more on small batches)."""
-    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
-    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
 
 
 @lru_cache(maxsize=16)
@@ -308,14 +306,7 @@ def solve_arm_natural(
     one arm in ``local_rot`` (B, J, 3, 3). vt1_rot/vt1_pos: world frame of vt1 (where the
     clavicle hangs); wrist_target (B, 3) m and hand_rot (B, 3, 3): the hand segment's
     world frame from its sensor. Returns (B,) bool: wrist target reached."""
-    b = len(vt1_pos)
-    rows = arm_rows(geom.skeleton, params, b)
-    side = 0 if geom.outward > 0 else 1
-    sel = slice(side * b, (side + 1) * b)
-    one = ArmRows(rows.upper[sel], rows.lower[sel], rows.outward[sel], rows.mirror[sel],
-                  tuple(o[sel] for o in rows.clavicle_offsets), rows.rest_shoulder[sel], rows.length[sel],
-                  Torso(rows.torso.points[sel], rows.torso.half_width[sel], rows.torso.half_depth[sel]),
-                  rows.joints[side:side + 1])
+    one = arm_rows(geom.skeleton, params, len(vt1_pos)).side(0 if geom.outward > 0 else 1)
     rot, reached = _solve_rows(one, vt1_rot, vt1_pos, wrist_target, hand_rot, params)
     local_rot[:, geom.joints[[0, 2, 3, 4]]] = rot
     return reached
