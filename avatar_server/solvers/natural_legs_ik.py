@@ -4,25 +4,34 @@ each foot is, how the foot is turned, how far the leg is "knee down") to joint r
 Stateless and batched over a leading axis N (B avatars of one tick, or F frames of one
 avatar): the state machine in :mod:`natural_legs` decides the targets, this module
 only does geometry. Y up, +Z forward, column vectors, identity = H-Anim rest.
+
+Both legs are solved in one pass. Inside, vectors are stored component first, (3, N, 2)
+(x, y, z, each over poses and legs), and rotations (3, 3, N, 2), row and column first:
+a component is then a plain view, dot and matrix products are one multiply and one
+reduction over all poses and both legs, and a live tick of a few avatars pays numpy's
+per-call overhead a few dozen times rather than a few hundred. The results are laid out
+(N, 2, ...) once, at the end.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
 
-from ..transforms import axis_rotation, normalize
-from .chains import aim, bone_end, hinge, hinge_angle_for_reach
-from .legs import KNEE_SIGN, X_AXIS, LegGeometry, LegSolution
+from ..transforms import EPS
+from .legs import KNEE_SIGN, LegGeometry, LegSolution
 
-Y_AXIS = np.array([0.0, 1.0, 0.0])
+_add = np.add.reduce
+_C1, _C2 = np.array([1, 2, 0]), np.array([2, 0, 1])
 
 
 @dataclass(frozen=True)
 class LegDims:
-    """Scalar leg dimensions derived from a :class:`LegGeometry` (metres, per leg)."""
+    """Scalar leg dimensions derived from a :class:`LegGeometry` (metres, per leg), and
+    the constants of the vectorized solve."""
 
     geom: LegGeometry
 
@@ -57,8 +66,8 @@ class LegDims:
     def span(self, bend: np.ndarray) -> np.ndarray:
         """(..., 2) hip-ankle distance of each leg with its knee bent by ``bend`` rad (0:
         thigh and shank in line, the straight leg)."""
-        u, lo = self.thigh_len, self.shank_len
-        return np.sqrt(u**2 + lo**2 + 2.0 * u * lo * np.cos(bend))
+        c = self._c
+        return np.sqrt(c.span_sq + c.span_cos * np.cos(bend))
 
     @cached_property
     def shank_lean_rest(self) -> np.ndarray:
@@ -67,59 +76,169 @@ class LegDims:
         v = g.rest[g.joints[:, 1]] - g.rest[g.joints[:, 2]]
         return np.arctan2(v[:, 2], v[:, 1])
 
-
-def foot_rotation(yaw: np.ndarray, pitch: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) world rotation of a foot turned to ``yaw`` about +Y and pitched heel up
-    (toes down) by ``pitch`` rad about its own +X."""
-    return axis_rotation("y", yaw) @ axis_rotation("x", pitch)
+    @cached_property
+    def _c(self) -> _Consts:
+        return _Consts(self)
 
 
-def _heel_pitch(dims: LegDims, hip: np.ndarray, ball: np.ndarray, yaw: np.ndarray, knee_yaw: np.ndarray,
-                dorsi_max: float, pitch_max: float, span: np.ndarray, iterations: int = 2) -> np.ndarray:
+class _Consts:
+    """Per-leg constants of :func:`solve_targets`, shaped to broadcast against (N, 2)
+    scalars, (3, N, 2) vectors and (3, 3, N, 2) rotations. Each is computed by the same
+    operations as the per-pose expression it replaces, so the results do not change."""
+
+    def __init__(self, dims: LegDims) -> None:
+        g = dims.geom
+        u, lo = dims.thigh_len, dims.shank_len
+        self.u, self.lo = u, lo
+        self.u2, self.lo2 = u**2, lo**2
+        self.u2_lo2 = u**2 - lo**2
+        self.span_sq, self.span_cos = u**2 + lo**2, 2.0 * u * lo
+        self.d_min, self.d_max = np.abs(u - lo) + 1e-6, u + lo - 1e-6
+        self.lean_rest = dims.shank_lean_rest
+        self.ball_height = dims.ball_height
+        # vectors (3, 1, 2) and, for matrix-vector products, (1, 3, 1, 2)
+        self.hip_in_root = _soa(g.hip_in_root)
+        self.thigh, self.shank, self.a2b = _soa(g.thigh), _soa(g.shank), _soa(g.ankle_to_ball)
+        self.thigh_dir = _soa(g.thigh / u[:, None])
+        self.a2b_y = g.ankle_to_ball[:, 1]
+        ax = g.ankle_to_ball
+        self.a0, self.a1, self.a2 = ax[:, 0], ax[:, 1], ax[:, 2]
+        # the knee hinge (chains.hinge_angle_for_reach), per leg
+        t, s = g.thigh, g.shank
+        a_coef = t[:, 1] * s[:, 1] + t[:, 2] * s[:, 2]
+        b_coef = KNEE_SIGN * (t[:, 2] * s[:, 1] - t[:, 1] * s[:, 2])
+        self.hinge_tt, self.hinge_ss = np.sum(t * t, axis=-1), np.sum(s * s, axis=-1)
+        self.hinge_xx = t[:, 0] * s[:, 0]
+        self.hinge_r, self.hinge_phi0 = np.hypot(a_coef, b_coef), np.arctan2(b_coef, a_coef)
+        # the rest end of the flexed leg, root frame: thigh + Rx(flex) shank
+        self.end_x = t[:, 0] + s[:, 0]
+        self.s1, self.s2, self.t1, self.t2 = s[:, 1], s[:, 2], t[:, 1], t[:, 2]
+
+
+def _soa(v: np.ndarray) -> np.ndarray:
+    """(2, 3) per-leg vectors -> (3, 1, 2)."""
+    return np.ascontiguousarray(v.T)[:, None, :]
+
+
+def _norm(v: np.ndarray) -> np.ndarray:
+    """(N, 2) lengths of (3, N, 2) vectors."""
+    return np.sqrt(_add(v * v, 0))
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    """(3, N, 2) unit vectors (zero stays zero), as transforms.normalize."""
+    return v / np.maximum(_norm(v), EPS)
+
+
+def _cross(a: np.ndarray, b: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """a x b of (3, N, 2) vectors."""
+    return np.subtract(a[_C1] * b[_C2], a[_C2] * b[_C1], out=out)
+
+
+def _mv(m: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(3, N, 2) m @ v for rotations m (3, 3, N, 2) and vectors v (3, N, 2) or (3, 1, 2)."""
+    return _add(m * v[None], 1)
+
+
+def _mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(3, 3, N, 2) a @ b."""
+    return _add(a[:, :, None] * b[None], 1)
+
+
+def _mtm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(3, 3, N, 2) a^T @ b."""
+    return _add(a[:, :, None] * b[:, None], 0)
+
+
+def _foot(cy: np.ndarray, sy: np.ndarray, pitch: np.ndarray) -> np.ndarray:
+    """(3, 3, N, 2) world rotation of a foot turned to the yaw of cos ``cy``, sin ``sy``
+    about +Y and pitched heel up (toes down) by ``pitch`` rad about its own +X:
+    Ry(yaw) @ Rx(pitch), entry by entry."""
+    cs = np.empty((2,) + pitch.shape)
+    np.sin(pitch, out=cs[0])
+    np.cos(pitch, out=cs[1])
+    m = np.empty((3, 3) + pitch.shape)
+    m[0, 0] = cy
+    m[1, 0] = 0.0
+    np.negative(sy, out=m[2, 0])
+    np.multiply(sy, cs, out=m[0, 1:])
+    m[1, 1] = cs[1]
+    np.negative(cs[0], out=m[1, 2])
+    np.multiply(cy, cs, out=m[2, 1:])
+    return m
+
+
+def _flat_foot_offset(c: _Consts, cy: np.ndarray, sy: np.ndarray) -> np.ndarray:
+    """(3, N, 2) ankle -> ball of a flat foot (pitch 0) turned to the yaw (cos cy, sin sy)."""
+    v = np.empty((3,) + cy.shape)
+    v[0] = cy * c.a0 + sy * c.a2
+    v[1] = c.a1
+    v[2] = -sy * c.a0 + cy * c.a2
+    return v
+
+
+def _yaw_vectors(c: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """(3, ...) horizontal unit vectors (sin, 0, cos) of a heading."""
+    v = np.empty((3,) + c.shape)
+    v[0] = s
+    v[1] = 0.0
+    v[2] = c
+    return v
+
+
+def _heel_pitch(c: _Consts, hip: np.ndarray, ball: np.ndarray, cy: np.ndarray, sy: np.ndarray,
+                kfwd: np.ndarray, dorsi_max: float, pitch_max: float, span: np.ndarray,
+                iterations: int = 2) -> np.ndarray:
     """(N, 2) heel lift (rad, pivoting about the ball) that keeps the ankle's dorsiflexion
     within ``dorsi_max``: fixed-point iterations of pitch = shank lean - rest lean - limit;
-    and that lets a leg of longest hip-ankle distance ``span`` (N, 2) reach its ball."""
-    g = dims.geom
-    u, lo = dims.thigh_len, dims.shank_len
-    fwd = np.stack([np.sin(yaw), np.zeros_like(yaw), np.cos(yaw)], axis=-1)
-    kfwd = np.stack([np.sin(knee_yaw), np.zeros_like(knee_yaw), np.cos(knee_yaw)], axis=-1)
-    pitch = np.zeros(yaw.shape)
+    and that lets a leg of longest hip-ankle distance ``span`` (N, 2) reach its ball.
+    hip, ball (3, N, 2) world; the foot's yaw as cos ``cy``, sin ``sy`` (N, 2); kfwd (3, N, 2)
+    the knee's heading."""
+    flat = _flat_foot_offset(c, cy, sy)
+    pitch = None
     for _ in range(iterations):
-        rf = foot_rotation(yaw, pitch)
-        ankle = ball - np.einsum("nkij,kj->nki", rf, g.ankle_to_ball)
-        knee = knee_in_plane(hip, ankle, kfwd, u, lo)
-        s = knee - ankle
-        lean = np.arctan2(np.sum(s * fwd, axis=-1), s[..., 1])
-        pitch = np.clip(lean - dims.shank_lean_rest - dorsi_max, 0.0, pitch_max)
-    # reach: a foot the leg cannot reach flat rises on its ball (toe-off) just enough
-    ax = g.ankle_to_ball  # (2, 3) foot frame
-    zeros = np.zeros(yaw.shape)
-    ry = foot_rotation(yaw, zeros)
-    q0 = -np.einsum("nkij,kj->nki", ry, ax * [1.0, 0.0, 0.0])
-    q1 = -np.einsum("nkij,kj->nki", ry, ax * [0.0, 1.0, 1.0])
-    q2 = -np.einsum("nkij,kj->nki", ry, np.stack([0.0 * ax[:, 0], -ax[:, 2], ax[:, 1]], -1))
-    r = hip - ball - q0
-    alpha = np.sum(r * q1, axis=-1)
-    beta = np.sum(r * q2, axis=-1)
-    gamma = 0.5 * (np.sum(r * r, axis=-1) + np.sum(q1 * q1, axis=-1) - span**2)
+        ankle = ball - (flat if pitch is None else _mv(_foot(cy, sy, pitch), c.a2b))
+        s = knee_in_plane(c, hip, ankle, kfwd) - ankle
+        lean = np.arctan2(s[0] * sy + s[2] * cy, s[1])
+        pitch = np.minimum(np.maximum(lean - c.lean_rest - dorsi_max, 0.0), pitch_max)
+    # reach: a foot the leg cannot reach flat rises on its ball (toe-off) just enough. With the
+    # foot pitched by p about the ball: ankle = ball + q0 + cos p q1 + sin p q2
+    r = hip - ball
+    r[0] += cy * c.a0  # - q0 = Ry (a0, 0, 0)
+    r[2] -= sy * c.a0
+    q1 = np.empty_like(r)  # -Ry (0, a1, a2)
+    q1[0] = -(sy * c.a2)
+    q1[1] = -c.a1
+    q1[2] = -(cy * c.a2)
+    q2 = np.empty_like(r)  # -Ry (0, -a2, a1)
+    q2[0] = -(sy * c.a1)
+    q2[1] = c.a2
+    q2[2] = -(cy * c.a1)
+    alpha = _add(r * q1, 0)
+    beta = _add(r * q2, 0)
+    gamma = 0.5 * (_add(r * r, 0) + _add(q1 * q1, 0) - span**2)
     rho = np.maximum(np.hypot(alpha, beta), 1e-9)
     phi = np.arctan2(beta, alpha)
-    need = gamma > alpha  # too far with the foot flat (cos 0 = 1)
-    p_reach = np.where(need & (phi > 0.0), np.clip(phi - np.arccos(np.clip(gamma / rho, -1.0, 1.0)), 0.0, phi), 0.0)
-    return np.clip(np.maximum(pitch, p_reach), 0.0, pitch_max)
+    need = (gamma > alpha) & (phi > 0.0)  # too far with the foot flat (cos 0 = 1)
+    if need.any():
+        lift = phi - np.arccos(np.minimum(np.maximum(gamma / rho, -1.0), 1.0))
+        pitch = np.maximum(pitch, np.where(need, np.minimum(np.maximum(lift, 0.0), phi), 0.0))
+    return np.minimum(np.maximum(pitch, 0.0), pitch_max)
 
 
-def knee_in_plane(hip: np.ndarray, ankle: np.ndarray, pole: np.ndarray, u: np.ndarray, lo: np.ndarray) -> np.ndarray:
-    """(N, 2, 3) knee of a two-bone leg (lengths u, lo per leg) from hip to ankle, bent
-    towards the ``pole`` direction (N, 2, 3). Out of reach: as straight / folded as it gets."""
+def knee_in_plane(c: _Consts, hip: np.ndarray, ankle: np.ndarray, pole: np.ndarray) -> np.ndarray:
+    """(3, N, 2) knee of a two-bone leg (lengths c.u, c.lo per leg) from hip to ankle, bent
+    towards the ``pole`` direction (all (3, N, 2)). Out of reach: as straight / folded as it
+    gets."""
     e = ankle - hip
-    d = np.linalg.norm(e, axis=-1)
-    d = np.clip(d, np.abs(u - lo) + 1e-6, u + lo - 1e-6)
-    eh = e / np.maximum(np.linalg.norm(e, axis=-1, keepdims=True), 1e-9)
-    a = (u**2 - lo**2 + d**2) / (2 * d)
-    h = np.sqrt(np.maximum(u**2 - a**2, 0.0))
-    n = normalize(pole - np.sum(pole * eh, axis=-1, keepdims=True) * eh + 1e-9 * Y_AXIS)
-    return hip + a[..., None] * eh + h[..., None] * n
+    d0 = _norm(e)
+    d = np.minimum(np.maximum(d0, c.d_min), c.d_max)
+    eh = e / np.maximum(d0, 1e-9)
+    a = (c.u2_lo2 + d * d) / (2 * d)
+    h = np.sqrt(np.maximum(c.u2 - a * a, 0.0))
+    n = pole - _add(pole * eh, 0) * eh
+    n[1] += 1e-9
+    return hip + a * eh + h * _unit(n)
 
 
 @dataclass
@@ -142,15 +261,22 @@ class LegTargets:
     bend: np.ndarray
 
 
+def body_yaw(root_rot: np.ndarray) -> np.ndarray:
+    """(N,) robust horizontal heading of the body for any pelvis tilt (upright to lying):
+    the heading of the horizontal part of the pelvis's forward (+Z) plus up (+Y) axes
+    (+Z where that vanishes)."""
+    vx = root_rot[:, 0, 2] + root_rot[:, 0, 1]
+    vz = root_rot[:, 2, 2] + root_rot[:, 2, 1]
+    bad = np.sqrt(vx * vx + vz * vz) < 1e-6
+    if bad.any():
+        vx, vz = np.where(bad, 0.0, vx), np.where(bad, 1.0, vz)
+    return np.arctan2(vx, vz)
+
+
 def body_frame(root_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Robust horizontal heading of the body for any pelvis tilt (upright to lying):
-    the horizontal part of the pelvis's forward (+Z) plus up (+Y) axes.
+    """Robust horizontal heading of the body (:func:`body_yaw`).
     Returns (yaw (N,), forward (N, 3), left (N, 3)), both horizontal unit vectors."""
-    v = root_rot[..., :, 2] + root_rot[..., :, 1]
-    v = v * np.array([1.0, 0.0, 1.0])
-    bad = np.linalg.norm(v, axis=-1) < 1e-6
-    v = np.where(bad[..., None], np.array([0.0, 0.0, 1.0]), v)
-    yaw = np.arctan2(v[..., 0], v[..., 2])
+    yaw = body_yaw(root_rot)
     fwd = np.stack([np.sin(yaw), np.zeros_like(yaw), np.cos(yaw)], axis=-1)
     left = np.stack([np.cos(yaw), np.zeros_like(yaw), -np.sin(yaw)], axis=-1)
     return yaw, fwd, left
@@ -161,9 +287,15 @@ def hips_world(geom: LegGeometry, root_rot: np.ndarray, root_pos: np.ndarray) ->
     return root_pos[:, None] + np.einsum("nij,kj->nki", root_rot, geom.hip_in_root)
 
 
+def _hips_soa(c: _Consts, rot: np.ndarray, root_pos: np.ndarray) -> np.ndarray:
+    """(3, N, 2) hip joint centres; rot (3, 3, N, 1) the pelvis rotation, root_pos (N, 3)."""
+    return root_pos.T[:, :, None] + _mv(rot, c.hip_in_root)
+
+
 def solve_targets(dims: LegDims, root_rot: np.ndarray, root_pos: np.ndarray, floor_y: float,
-                  tg: LegTargets, p) -> LegSolution:
-    """Joint rotations for N poses from their targets; ``p`` is a NaturalLegParams.
+                  tg: LegTargets, p, yaw: np.ndarray | None = None) -> LegSolution:
+    """Joint rotations for N poses from their targets; ``p`` is a NaturalLegParams; ``yaw``
+    (N,) the body's heading (:func:`body_yaw`) if the caller has it already.
 
     Foot on the floor: the ball at its target, the foot flat with its heading, the heel
     rising about the ball once the ankle would dorsiflex more than ``p.dorsi_max_deg``;
@@ -173,89 +305,126 @@ def solve_targets(dims: LegDims, root_rot: np.ndarray, root_pos: np.ndarray, flo
     (``p.kneel_toe_pitch_deg``). In between, ankle target, knee direction and foot
     angles are blended by the kneel weight and the legs solved once more by IK.
     """
-    g = dims.geom
+    c = dims._c
     n = len(root_pos)
-    u, lo = dims.thigh_len, dims.shank_len
-    hip = hips_world(g, root_rot, root_pos)
-    body_yaw, fwd, left = body_frame(root_rot)
+    rot = root_rot.transpose(1, 2, 0)[..., None]  # (3, 3, N, 1)
+    hip = _hips_soa(c, rot, root_pos)
 
     # --- foot on the floor
-    ball = np.empty((n, 2, 3))
-    ball[..., 0] = tg.ball_xz[..., 0]
-    ball[..., 2] = tg.ball_xz[..., 1]
-    ball[..., 1] = floor_y + dims.ball_height + tg.lift
+    ball = np.empty((3, n, 2))
+    ball[0] = tg.ball_xz[..., 0]
+    ball[2] = tg.ball_xz[..., 1]
+    np.add(floor_y + c.ball_height, tg.lift, out=ball[1])
     kneel = tg.kneel
-    span = dims.span(tg.bend)
-    need_heel = kneel < 1.0
-    pitch_f = np.zeros((n, 2))
-    if np.any(need_heel):
-        pitch_f = _heel_pitch(dims, hip, ball, tg.yaw, tg.knee_yaw, np.radians(p.dorsi_max_deg),
-                              np.radians(p.heel_pitch_max_deg), span)
-    rf = foot_rotation(tg.yaw, pitch_f)
-    ankle_f = ball - np.einsum("nkij,kj->nki", rf, g.ankle_to_ball)
-    kdir_f = np.stack([np.sin(tg.knee_yaw), np.zeros((n, 2)), np.cos(tg.knee_yaw)], axis=-1)
-
-    if np.any(kneel > 0.0):
-        # --- knee down
-        toe_pitch = np.radians(p.kneel_toe_pitch_deg)
-        rk = foot_rotation(np.broadcast_to(body_yaw[:, None], (n, 2)), np.full((n, 2), toe_pitch))
-        ankle_h = -np.einsum("nkj,kj->nk", rk[..., 1, :], g.ankle_to_ball) + dims.ball_height
-        knee_y = floor_y + p.knee_contact_m
-        thigh_dir = np.einsum("nij,kj->nki", root_rot, g.thigh / u[:, None])
-        dirh = thigh_dir * np.array([1.0, 0.0, 1.0]) + p.kneel_knee_forward * fwd[:, None]
-        dirh = normalize(dirh + 1e-9 * fwd[:, None])
-        drop = np.maximum(hip[..., 1] - knee_y, 0.0)
-        reach = np.sqrt(np.maximum(u**2 - drop**2, 0.0))
-        knee_g = hip + reach[..., None] * dirh
-        knee_g[..., 1] = np.maximum(knee_y, hip[..., 1] - u)
-        rise = floor_y + ankle_h - knee_g[..., 1]
-        back = np.sqrt(np.maximum(lo**2 - rise**2, 0.0))
-        ankle_g = knee_g - back[..., None] * fwd[:, None]
-        ankle_g[..., 1] = floor_y + ankle_h
-        w = kneel[..., None]
-        ankle_t = ankle_f + w * (ankle_g - ankle_f)
-        kdir = normalize((1 - w) * kdir_f + w * normalize(knee_g - 0.5 * (hip + ankle_g) + 1e-9 * fwd[:, None]))
-        yaw_t = tg.yaw + kneel * _wrap(body_yaw[:, None] - tg.yaw)
-        pitch_t = pitch_f + kneel * (toe_pitch - pitch_f)
-        rf = foot_rotation(yaw_t, pitch_t)
+    span = np.sqrt(c.span_sq + c.span_cos * np.cos(tg.bend))
+    cy, sy = np.cos(tg.yaw), np.sin(tg.yaw)
+    kdir_f = _yaw_vectors(np.cos(tg.knee_yaw), np.sin(tg.knee_yaw))
+    any_kneel = bool((kneel > 0.0).any())
+    if any_kneel and bool((kneel >= 1.0).all()):
+        pitch_f = np.zeros((n, 2))
+        ankle_f = ball - _flat_foot_offset(c, cy, sy)
     else:
-        ankle_t, kdir, yaw_t = ankle_f, kdir_f, tg.yaw
-    toe_rot = axis_rotation("y", yaw_t)
-    return two_bone_legs(g, root_rot, root_pos, hip, ankle_t, kdir, rf, toe_rot, span)
+        pitch_f = _heel_pitch(c, hip, ball, cy, sy, kdir_f, math.radians(p.dorsi_max_deg),
+                              math.radians(p.heel_pitch_max_deg), span)
+        rf = _foot(cy, sy, pitch_f)
+        ankle_f = ball - _mv(rf, c.a2b)
+
+    if any_kneel:
+        # --- knee down
+        if yaw is None:
+            yaw = body_yaw(root_rot)
+        cb, sb = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        fwd = _yaw_vectors(cb, sb)  # (3, N, 1)
+        toe_pitch = math.radians(p.kneel_toe_pitch_deg)
+        ct, st = math.cos(toe_pitch), math.sin(toe_pitch)
+        # height of the ankle above the ball with the toes tucked: -(Ry Rx(toe) a2b)_y
+        ankle_h = -(0.0 * c.a0 + ct * c.a1 + -st * c.a2) + c.ball_height
+        knee_y = floor_y + p.knee_contact_m
+        dirh = _mv(rot, c.thigh_dir)
+        dirh[1] = 0.0
+        dirh += p.kneel_knee_forward * fwd
+        dirh = _unit(dirh + 1e-9 * fwd)
+        drop = np.maximum(hip[1] - knee_y, 0.0)
+        reach = np.sqrt(np.maximum(c.u2 - drop**2, 0.0))
+        knee_g = hip + reach * dirh
+        knee_g[1] = np.maximum(knee_y, hip[1] - c.u)
+        rise = floor_y + ankle_h - knee_g[1]
+        back = np.sqrt(np.maximum(c.lo2 - rise**2, 0.0))
+        ankle_g = knee_g - back * fwd
+        ankle_g[1] = floor_y + ankle_h
+        w = kneel
+        ankle_t = ankle_f + w * (ankle_g - ankle_f)
+        kdir = _unit((1 - w) * kdir_f + w * _unit(knee_g - 0.5 * (hip + ankle_g) + 1e-9 * fwd))
+        yaw_t = tg.yaw + kneel * _wrap(yaw[:, None] - tg.yaw)
+        pitch_t = pitch_f + kneel * (toe_pitch - pitch_f)
+        cy, sy = np.cos(yaw_t), np.sin(yaw_t)
+        rf = _foot(cy, sy, pitch_t)
+    else:
+        ankle_t, kdir = ankle_f, kdir_f
+    return two_bone_legs(c, root_rot, rot, root_pos, hip, ankle_t, kdir, rf, cy, sy, span)
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def two_bone_legs(g: LegGeometry, root_rot: np.ndarray, root_pos: np.ndarray, hip: np.ndarray, ankle: np.ndarray,
-                  knee_dir: np.ndarray, foot_rot: np.ndarray, toe_rot: np.ndarray, span: np.ndarray) -> LegSolution:
+def _frame(x_hint: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(3 columns, 3, N, 2) rotation whose y column is ``y`` made unit and whose x column is
+    ``x_hint`` made perpendicular to it; z = x cross y (as transforms.frame_from_axes, but
+    column first: element [c] is column c)."""
+    f = np.empty((3,) + y.shape)
+    np.divide(y, np.maximum(_norm(y), EPS), out=f[1])
+    x = x_hint - _add(x_hint * f[1], 0) * f[1]
+    np.divide(x, np.maximum(_norm(x), EPS), out=f[0])
+    _cross(f[0], f[1], out=f[2])
+    return f
+
+
+def two_bone_legs(c: _Consts, root_rot: np.ndarray, rot: np.ndarray, root_pos: np.ndarray, hip: np.ndarray,
+                  ankle: np.ndarray, knee_dir: np.ndarray, foot_rot: np.ndarray, cy: np.ndarray, sy: np.ndarray,
+                  span: np.ndarray) -> LegSolution:
     """Legs by two-bone IK: hip to ankle target, knee bending towards knee_dir (world,
-    (N, 2, 3)); the foot gets foot_rot and the toes toe_rot (world, (N, 2, 3, 3)). A leg
-    extends to at most ``span`` (N, 2) m; a target further away it points at."""
+    (3, N, 2)); the foot gets foot_rot ((3, 3, N, 2), world) and the toes the yaw of cos
+    ``cy``, sin ``sy`` (N, 2). A leg extends to at most ``span`` (N, 2) m; a target further
+    away it points at. root_rot (N, 3, 3) and its (3, 3, N, 1) view ``rot``."""
     n = len(root_pos)
-    local = np.broadcast_to(np.eye(3), (n, 2, 6, 3, 3)).copy()
-    rt = np.swapaxes(root_rot, -1, -2)
-    thigh_rot = np.empty((n, 2, 3, 3))
-    lower_rot = np.empty((n, 2, 3, 3))
-    knee = np.empty((n, 2, 3))
-    for k in range(2):
-        w = np.einsum("nij,nj->ni", rt, ankle[:, k] - hip[:, k])
-        dist = np.linalg.norm(w, axis=-1)
-        flex, _ = hinge_angle_for_reach(g.thigh[k], g.shank[k], np.minimum(dist, span[:, k]), KNEE_SIGN)
-        w0 = bone_end(g.thigh[k], g.shank[k], flex, KNEE_SIGN)
-        # the knee bends towards knee_dir: the hinge axis (+X) is knee_dir x leg direction
-        side = np.cross(np.einsum("nij,nj->ni", rt, knee_dir[:, k]), w)
-        side = side + 1e-9 * X_AXIS
-        hip_local = aim(w0, np.broadcast_to(X_AXIS, w0.shape), w, side)
-        knee_local = hinge(flex, KNEE_SIGN)
-        thigh_rot[:, k] = root_rot @ hip_local
-        lower_rot[:, k] = thigh_rot[:, k] @ knee_local
-        local[:, k, 0] = hip_local
-        local[:, k, 1] = knee_local
-        local[:, k, 2] = np.swapaxes(lower_rot[:, k], -1, -2) @ foot_rot[:, k]
-        local[:, k, 4] = np.swapaxes(foot_rot[:, k], -1, -2) @ toe_rot[:, k]
-        knee[:, k] = hip[:, k] + np.einsum("nij,j->ni", thigh_rot[:, k], g.thigh[k])
-    ankle_pos = knee + np.einsum("nkij,kj->nki", lower_rot, g.shank)
-    ball = ankle_pos + np.einsum("nkij,kj->nki", foot_rot, g.ankle_to_ball)
-    return LegSolution(local, root_pos.copy(), ball, knee, thigh_rot, lower_rot, hip)
+    w = _add(rot * (ankle - hip)[:, None], 0)  # root frame
+    dist = _norm(w)
+    # knee flexion (chains.hinge_angle_for_reach with the per-leg constants)
+    k = 0.5 * (np.minimum(dist, span) ** 2 - c.hinge_tt - c.hinge_ss) - c.hinge_xx
+    flex = c.hinge_phi0 + np.arccos(np.minimum(np.maximum(k / c.hinge_r, -1.0), 1.0))
+    cf, sf = np.cos(KNEE_SIGN * flex), np.sin(KNEE_SIGN * flex)
+    w0 = np.empty((3, n, 2))  # rest end of the flexed leg: thigh + Rx(flex) shank
+    w0[0] = c.end_x
+    w0[1] = c.t1 + (cf * c.s1 - sf * c.s2)
+    w0[2] = c.t2 + (sf * c.s1 + cf * c.s2)
+    # the knee bends towards knee_dir: the hinge axis (+X) is knee_dir x leg direction
+    side = _cross(_add(rot * knee_dir[:, None], 0), w)
+    side[0] += 1e-9
+    x_axis = np.zeros((3, 1, 1))
+    x_axis[0] = 1.0
+    f0, f1 = _frame(x_axis, w0), _frame(side, w)
+    hip_local = _add(f1[:, :, None] * f0[:, None], 0)  # f1 @ f0^T
+    out = np.zeros((6, 3, 3, n, 2))  # the six leg joints, rows and columns first
+    out[:, 0, 0] = out[:, 1, 1] = out[:, 2, 2] = 1.0
+    out[0] = hip_local
+    out[1, 1, 1] = out[1, 2, 2] = cf
+    out[1, 2, 1] = sf
+    out[1, 1, 2] = -sf
+    thigh_rot = _mm(rot, hip_local)
+    lower_rot = _mm(thigh_rot, out[1])
+    out[2] = _mtm(lower_rot, foot_rot)
+    # toes: Ry(yaw); foot^T toes
+    toe = np.zeros((3, 3) + cy.shape)
+    toe[0, 0] = toe[2, 2] = cy
+    toe[0, 2] = sy
+    toe[2, 0] = -sy
+    toe[1, 1] = 1.0
+    out[4] = _mtm(foot_rot, toe)
+    knee = hip + _mv(thigh_rot, c.thigh)
+    ball = knee + _mv(lower_rot, c.shank) + _mv(foot_rot, c.a2b)
+    return LegSolution(np.ascontiguousarray(out.transpose(3, 4, 0, 1, 2)), root_pos.copy(),
+                       np.ascontiguousarray(ball.transpose(1, 2, 0)), np.ascontiguousarray(knee.transpose(1, 2, 0)),
+                       np.ascontiguousarray(thigh_rot.transpose(2, 3, 0, 1)),
+                       np.ascontiguousarray(lower_rot.transpose(2, 3, 0, 1)),
+                       np.ascontiguousarray(hip.transpose(1, 2, 0)))
