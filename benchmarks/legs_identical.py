@@ -57,7 +57,7 @@ def live(out: dict) -> None:
             rows = {}
             legs_solve = solver.legs.solve
 
-            def spy(*a, _rows=rows):
+            def spy(*a, _rows=rows, legs_solve=legs_solve):
                 res = legs_solve(*a)
                 _rows.setdefault("r", []).append(res)
                 return res

@@ -82,7 +82,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .legs import LegGeometry, LegSolution
-from .natural_legs_ik import LegDims, LegTargets, body_frame, hips_world, solve_targets
+from .natural_legs_ik import LegDims, LegTargets, body_yaw, hips_world, solve_targets
 from .pose import KneelStyle, Posture
 
 NO_CONTEXT = -1
@@ -582,14 +582,31 @@ class NaturalLegs:
         self._state = [_Avatar() for _ in range(n)]
 
     def _inputs(self, root_rot: np.ndarray, root_pos: np.ndarray):
+        """The tick's inputs: hips (N, 2, 3) and body yaw (N,) for the geometry, and as
+        Python lists for the state machine (hips, yaw, pelvis up cosine, root x and z)."""
         hips = hips_world(self.geom, root_rot, root_pos)
-        yaw, _, _ = body_frame(root_rot)
-        return hips.tolist(), yaw.tolist(), root_rot[:, 1, 1].tolist(), root_pos[:, [0, 2]].tolist()
+        yaw = body_yaw(root_rot)
+        return hips, yaw, (hips.tolist(), yaw.tolist(), root_rot[:, 1, 1].tolist(),
+                           root_pos[:, 0].tolist(), root_pos[:, 2].tolist())
 
-    def _targets(self, rows: np.ndarray) -> LegTargets:
+    def _run(self, states: list[_Avatar], lists, floor_y: float, t_s: np.ndarray, kneel_style: np.ndarray):
+        """The state machine over the rows of ``lists`` (avatar i with states[i], or all rows
+        with the one state): (targets (N, 14), posture (N,), kneel style (N,))."""
+        tick = self._rules.tick
+        hips, yaw, upc, rx, rz = lists
+        t_l = np.asarray(t_s, dtype=float).tolist()
+        ctx = np.asarray(kneel_style).tolist()
+        if len(states) == 1:
+            states = states * len(t_l)
+        res = [tick(st, t, x, z, h, y, u, floor_y, int(c))
+               for st, t, x, z, h, y, u, c in zip(states, t_l, rx, rz, hips, yaw, upc, ctx, strict=True)]
+        rows, posture, style = zip(*res, strict=True)
+        return np.array(rows, dtype=float), np.array(posture, dtype=np.int64), np.array(style, dtype=np.int64)
+
+    @staticmethod
+    def _targets(rows: np.ndarray) -> LegTargets:
         r = rows.reshape(-1, 2, 7)
-        return LegTargets(r[..., :2].copy(), r[..., 2].copy(), r[..., 3].copy(), r[..., 4].copy(), r[..., 5].copy(),
-                          r[..., 6].copy())
+        return LegTargets(r[..., :2], r[..., 2], r[..., 3], r[..., 4], r[..., 5], r[..., 6])
 
     def solve(self, root_rot: np.ndarray, root_pos: np.ndarray, floor_y: float, t_s: np.ndarray,
               kneel_style: np.ndarray) -> tuple[LegSolution, np.ndarray, np.ndarray]:
@@ -599,17 +616,10 @@ class NaturalLegs:
         b = len(root_pos)
         if len(self._state) != b:
             self.reset(b)
-        hips, yaw, upc, rxz = self._inputs(root_rot, root_pos)
-        t_l = np.asarray(t_s, dtype=float).tolist()
-        ctx = np.asarray(kneel_style).tolist()
-        rows = np.empty((b, 14))
-        posture = np.empty(b, dtype=np.int64)
-        style = np.empty(b, dtype=np.int64)
-        for i in range(b):
-            out, posture[i], style[i] = self._rules.tick(self._state[i], t_l[i], rxz[i][0], rxz[i][1], hips[i],
-                                                         yaw[i], upc[i], floor_y, int(ctx[i]))
-            rows[i] = out
-        sol = solve_targets(self._rules.dims, root_rot, root_pos, floor_y, self._targets(rows), self.params)
+        hips, yaw, lists = self._inputs(root_rot, root_pos)
+        rows, posture, style = self._run(self._state, lists, floor_y, t_s, kneel_style)
+        sol = solve_targets(self._rules.dims, root_rot, root_pos, floor_y, self._targets(rows), self.params,
+                            hip=hips, yaw=yaw)
         return sol, posture, style
 
     def solve_sequence(self, root_rot: np.ndarray, root_pos: np.ndarray, floor_y: float, t_s: np.ndarray,
@@ -618,17 +628,8 @@ class NaturalLegs:
         of :meth:`solve`. The state machine runs frame by frame on Python scalars; the
         geometry runs once over all frames."""
         self.reset(1)
-        n = len(root_pos)
-        hips, yaw, upc, rxz = self._inputs(root_rot, root_pos)
-        t_l = np.asarray(t_s, dtype=float).tolist()
-        ctx = np.asarray(kneel_style).tolist()
-        rows = [None] * n
-        posture = np.empty(n, dtype=np.int64)
-        style = np.empty(n, dtype=np.int64)
-        st, tick = self._state[0], self._rules.tick
-        for i in range(n):
-            rows[i], posture[i], style[i] = tick(st, t_l[i], rxz[i][0], rxz[i][1], hips[i], yaw[i], upc[i],
-                                                 floor_y, int(ctx[i]))
-        sol = solve_targets(self._rules.dims, root_rot, root_pos, floor_y,
-                            self._targets(np.asarray(rows, dtype=float).reshape(n, 14)), self.params)
+        hips, yaw, lists = self._inputs(root_rot, root_pos)
+        rows, posture, style = self._run(self._state, lists, floor_y, t_s, kneel_style)
+        sol = solve_targets(self._rules.dims, root_rot, root_pos, floor_y, self._targets(rows.reshape(-1, 14)),
+                            self.params, hip=hips, yaw=yaw)
         return sol, posture, style

@@ -97,7 +97,6 @@ class _Consts:
         self.lean_rest = dims.shank_lean_rest
         self.ball_height = dims.ball_height
         # vectors (3, 1, 2) and, for matrix-vector products, (1, 3, 1, 2)
-        self.hip_in_root = _soa(g.hip_in_root)
         self.thigh, self.shank, self.a2b = _soa(g.thigh), _soa(g.shank), _soa(g.ankle_to_ball)
         self.thigh_dir = _soa(g.thigh / u[:, None])
         self.a2b_y = g.ankle_to_ball[:, 1]
@@ -282,20 +281,16 @@ def body_frame(root_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return yaw, fwd, left
 
 
+
 def hips_world(geom: LegGeometry, root_rot: np.ndarray, root_pos: np.ndarray) -> np.ndarray:
     """(N, 2, 3) hip joint centres from the pelvis segment frame."""
     return root_pos[:, None] + np.einsum("nij,kj->nki", root_rot, geom.hip_in_root)
 
 
-def _hips_soa(c: _Consts, rot: np.ndarray, root_pos: np.ndarray) -> np.ndarray:
-    """(3, N, 2) hip joint centres; rot (3, 3, N, 1) the pelvis rotation, root_pos (N, 3)."""
-    return root_pos.T[:, :, None] + _mv(rot, c.hip_in_root)
-
-
 def solve_targets(dims: LegDims, root_rot: np.ndarray, root_pos: np.ndarray, floor_y: float,
-                  tg: LegTargets, p, yaw: np.ndarray | None = None) -> LegSolution:
-    """Joint rotations for N poses from their targets; ``p`` is a NaturalLegParams; ``yaw``
-    (N,) the body's heading (:func:`body_yaw`) if the caller has it already.
+                  tg: LegTargets, p, hip: np.ndarray | None = None, yaw: np.ndarray | None = None) -> LegSolution:
+    """Joint rotations for N poses from their targets; ``p`` is a NaturalLegParams; ``hip``
+    (N, 2, 3) and ``yaw`` (N,): :func:`hips_world` and :func:`body_yaw` if the caller has them.
 
     Foot on the floor: the ball at its target, the foot flat with its heading, the heel
     rising about the ball once the ankle would dorsiflex more than ``p.dorsi_max_deg``;
@@ -308,7 +303,9 @@ def solve_targets(dims: LegDims, root_rot: np.ndarray, root_pos: np.ndarray, flo
     c = dims._c
     n = len(root_pos)
     rot = root_rot.transpose(1, 2, 0)[..., None]  # (3, 3, N, 1)
-    hip = _hips_soa(c, rot, root_pos)
+    if hip is None:
+        hip = hips_world(dims.geom, root_rot, root_pos)
+    hip_aos, hip = hip, hip.transpose(2, 0, 1)  # (3, N, 2)
 
     # --- foot on the floor
     ball = np.empty((3, n, 2))
@@ -361,7 +358,7 @@ def solve_targets(dims: LegDims, root_rot: np.ndarray, root_pos: np.ndarray, flo
         rf = _foot(cy, sy, pitch_t)
     else:
         ankle_t, kdir = ankle_f, kdir_f
-    return two_bone_legs(c, root_rot, rot, root_pos, hip, ankle_t, kdir, rf, cy, sy, span)
+    return two_bone_legs(c, rot, root_pos, hip_aos, ankle_t, kdir, rf, cy, sy, span)
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -380,14 +377,15 @@ def _frame(x_hint: np.ndarray, y: np.ndarray) -> np.ndarray:
     return f
 
 
-def two_bone_legs(c: _Consts, root_rot: np.ndarray, rot: np.ndarray, root_pos: np.ndarray, hip: np.ndarray,
-                  ankle: np.ndarray, knee_dir: np.ndarray, foot_rot: np.ndarray, cy: np.ndarray, sy: np.ndarray,
+def two_bone_legs(c: _Consts, rot: np.ndarray, root_pos: np.ndarray, hip_aos: np.ndarray, ankle: np.ndarray,
+                  knee_dir: np.ndarray, foot_rot: np.ndarray, cy: np.ndarray, sy: np.ndarray,
                   span: np.ndarray) -> LegSolution:
     """Legs by two-bone IK: hip to ankle target, knee bending towards knee_dir (world,
     (3, N, 2)); the foot gets foot_rot ((3, 3, N, 2), world) and the toes the yaw of cos
     ``cy``, sin ``sy`` (N, 2). A leg extends to at most ``span`` (N, 2) m; a target further
-    away it points at. root_rot (N, 3, 3) and its (3, 3, N, 1) view ``rot``."""
+    away it points at. rot (3, 3, N, 1): the pelvis rotation; hip_aos (N, 2, 3) the hips."""
     n = len(root_pos)
+    hip = hip_aos.transpose(2, 0, 1)
     w = _add(rot * (ankle - hip)[:, None], 0)  # root frame
     dist = _norm(w)
     # knee flexion (chains.hinge_angle_for_reach with the per-leg constants)
@@ -426,5 +424,4 @@ def two_bone_legs(c: _Consts, root_rot: np.ndarray, rot: np.ndarray, root_pos: n
     return LegSolution(np.ascontiguousarray(out.transpose(3, 4, 0, 1, 2)), root_pos.copy(),
                        np.ascontiguousarray(ball.transpose(1, 2, 0)), np.ascontiguousarray(knee.transpose(1, 2, 0)),
                        np.ascontiguousarray(thigh_rot.transpose(2, 3, 0, 1)),
-                       np.ascontiguousarray(lower_rot.transpose(2, 3, 0, 1)),
-                       np.ascontiguousarray(hip.transpose(1, 2, 0)))
+                       np.ascontiguousarray(lower_rot.transpose(2, 3, 0, 1)), hip_aos)
