@@ -86,6 +86,8 @@ from .natural_legs_ik import LegDims, LegTargets, body_yaw, hips_world, solve_ta
 from .pose import KneelStyle, Posture
 
 NO_CONTEXT = -1
+_STANDING, _KNEE_BENDING, _KNEE_ON_GROUND = (int(Posture.STANDING), int(Posture.KNEE_BENDING),
+                                             int(Posture.KNEE_ON_GROUND))
 
 
 @dataclass(frozen=True)
@@ -154,7 +156,7 @@ class NaturalLegParams:
     blend_s: float = 0.20  # time to blend between foot-down and knee-down (s)
 
 
-@dataclass
+@dataclass(slots=True)
 class _Foot:
     x: float = 0.0
     z: float = 0.0
@@ -173,7 +175,7 @@ class _Foot:
     w: float = 0.0  # kneel weight (linear ramp; smoothstep applied on output)
 
 
-@dataclass
+@dataclass(slots=True)
 class _Avatar:
     started: bool = False
     t: float = 0.0
@@ -239,6 +241,17 @@ class _Rules:
         self.bend0 = math.radians(p.knee_bend_min_deg)
         self.bend1 = math.radians(p.gait_knee_bend_deg)
         self.bend_swing = math.radians(p.swing_knee_bend_deg)
+        # per-tick constants, each the expression the tick used to evaluate
+        self.tau_v, self.tau_fast, self.tau_slow = (max(p.velocity_tau_s, 1e-6), max(p.sway_fast_tau_s, 1e-6),
+                                                    max(p.sway_slow_tau_s, 1e-6))
+        self.blend = max(p.blend_s, 1e-6)
+        self.gait_div = max(p.gait_speed_m_s, 1e-6)
+        self.bend_d = self.bend1 - self.bend0
+        self.kout_d = [self.kout_gait[k] - self.kout[k] for k in range(2)]
+        self.exit_h = self.kneel_h + p.rise_exit_m
+        self.crouch_h = p.crouch_height * self.stand_h
+        self.step_h = p.step_min_height * self.stand_h
+        self._dt_alphas = (None, 0.0, 0.0, 0.0)  # (dt, velocity, fast, slow smoothing weights) of the last dt
 
     # -- geometry helpers (scalar)
     def _neutral(self, k: int, hip, yaw: float, vx: float, vz: float, ahead_s: float) -> tuple[float, float, float]:
@@ -358,18 +371,21 @@ class _Rules:
             if not (dt > 0.0) or not math.isfinite(dt):
                 dt = 0.0
             else:
-                a = 1.0 - math.exp(-dt / max(p.velocity_tau_s, 1e-6))
+                last, a, a_fast, a_slow = self._dt_alphas  # avatars and ticks mostly share their dt
+                if dt != last:
+                    a = 1.0 - math.exp(-dt / self.tau_v)
+                    a_fast = 1.0 - math.exp(-dt / self.tau_fast)
+                    a_slow = 1.0 - math.exp(-dt / self.tau_slow)
+                    self._dt_alphas = (dt, a, a_fast, a_slow)
                 ux, uz = (root_x - st.px) / dt, (root_z - st.pz) / dt
                 st.vx += a * (ux - st.vx)
                 st.vz += a * (uz - st.vz)
                 st.vy += a * ((hip_h - st.hy) / dt - st.vy)
                 st.hy = hip_h
-                a = 1.0 - math.exp(-dt / max(p.sway_fast_tau_s, 1e-6))
-                st.fx += a * (ux - st.fx)
-                st.fz += a * (uz - st.fz)
-                a = 1.0 - math.exp(-dt / max(p.sway_slow_tau_s, 1e-6))
-                st.sx += a * (ux - st.sx)
-                st.sz += a * (uz - st.sz)
+                st.fx += a_fast * (ux - st.fx)
+                st.fz += a_fast * (uz - st.fz)
+                st.sx += a_slow * (ux - st.sx)
+                st.sz += a_slow * (uz - st.sz)
                 st.t, st.px, st.pz = t, root_x, root_z
         speed = math.hypot(st.vx, st.vz)
         feet = st.feet
@@ -385,7 +401,7 @@ class _Rules:
                 st.low_h = hip_h
             else:
                 st.low_h = min(st.low_h, hip_h)
-            if hip_h > self.kneel_h + p.rise_exit_m or (upright and hip_h > st.low_h + p.rise_exit_m):
+            if hip_h > self.exit_h or (upright and hip_h > st.low_h + p.rise_exit_m):
                 for k, f in enumerate(feet):
                     if f.down:
                         f.down = False
@@ -425,14 +441,14 @@ class _Rules:
 
         # --- outputs
         out: list[float] = []
-        ramp = min(speed / max(p.gait_speed_m_s, 1e-6), 1.0)
-        bend = self.bend0 + (self.bend1 - self.bend0) * ramp
+        ramp = min(speed / self.gait_div, 1.0)
+        bend = self.bend0 + self.bend_d * ramp
         for k, f in enumerate(feet):
             target = 1.0 if f.down else 0.0
             if first:
                 f.w = target
-            elif dt > 0.0:
-                rate = dt / max(p.blend_s, 1e-6)
+            elif dt > 0.0 and f.w != target:
+                rate = dt / self.blend
                 f.w = min(f.w + rate, target) if target > f.w else max(f.w - rate, target)
             if f.swing:
                 bx, bz, fy, lift, s = self._swing_pose(k, f, st, t, hips, yaw)
@@ -444,15 +460,16 @@ class _Rules:
             else:
                 bx, bz, fy, lift = f.x, f.z, f.yaw, 0.0
                 b = bend
-            kout = self.kout[k] + (self.kout_gait[k] - self.kout[k]) * ramp
-            out += [bx, bz, lift, fy, fy + kout, _smooth(f.w), b]
+            w = f.w
+            out += [bx, bz, lift, fy, fy + (self.kout[k] + self.kout_d[k] * ramp),
+                    w if w == 0.0 or w == 1.0 else _smooth(w), b]
         if any_down:
-            posture = Posture.KNEE_ON_GROUND
-        elif hip_h < p.crouch_height * self.stand_h:
-            posture = Posture.KNEE_BENDING
+            posture = _KNEE_ON_GROUND
+        elif hip_h < self.crouch_h:
+            posture = _KNEE_BENDING
         else:
-            posture = Posture.STANDING
-        return out, int(posture), st.style
+            posture = _STANDING
+        return out, posture, st.style
 
     def _set_style(self, st: _Avatar, style: int, hips, yaw: float, t: float, floor_y: float) -> None:
         """Kneel in the given style: both knees, or the rear foot's knee with the front
@@ -508,7 +525,7 @@ class _Rules:
         feet = st.feet
         if any_down:
             return
-        standing = hip_h >= p.step_min_height * self.stand_h and st.vy > -p.step_max_drop_m_s
+        standing = hip_h >= self.step_h and st.vy > -p.step_max_drop_m_s
         gait = speed > p.gait_speed_m_s
         if event is not None and standing and gait:
             # a bob minimum: walking, the foot the pelvis sways towards has landed and the other
@@ -536,7 +553,7 @@ class _Rules:
             return
         best, best_score = -1, 1.0
         # sideways sway of the pelvis (left of the heading > 0): the weight moves towards that side
-        sway = self._sway(st, yaw)
+        sway = self._sway(st, yaw) if gait else 0.0
         for k, f in enumerate(feet):
             nx, nz, nyaw = self._neutral(k, hips[k], yaw, st.vx, st.vz, 0.0)
             score = 0.0

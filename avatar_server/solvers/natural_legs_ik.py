@@ -99,9 +99,11 @@ class _Consts:
         # vectors (3, 1, 2) and, for matrix-vector products, (1, 3, 1, 2)
         self.thigh, self.shank, self.a2b = _soa(g.thigh), _soa(g.shank), _soa(g.ankle_to_ball)
         self.thigh_dir = _soa(g.thigh / u[:, None])
-        self.a2b_y = g.ankle_to_ball[:, 1]
         ax = g.ankle_to_ball
         self.a0, self.a1, self.a2 = ax[:, 0], ax[:, 1], ax[:, 2]
+        zero = np.zeros(2)
+        self.foot_basis = -np.array([[self.a0, zero, zero], [zero, self.a1, self.a2],
+                                     [zero, -self.a2, self.a1]])[:, :, None, :]
         # the knee hinge (chains.hinge_angle_for_reach), per leg
         t, s = g.thigh, g.shank
         a_coef = t[:, 1] * s[:, 1] + t[:, 2] * s[:, 2]
@@ -167,13 +169,15 @@ def _foot(cy: np.ndarray, sy: np.ndarray, pitch: np.ndarray) -> np.ndarray:
     return m
 
 
-def _flat_foot_offset(c: _Consts, cy: np.ndarray, sy: np.ndarray) -> np.ndarray:
-    """(3, N, 2) ankle -> ball of a flat foot (pitch 0) turned to the yaw (cos cy, sin sy)."""
-    v = np.empty((3,) + cy.shape)
-    v[0] = cy * c.a0 + sy * c.a2
-    v[1] = c.a1
-    v[2] = -sy * c.a0 + cy * c.a2
-    return v
+def _foot_basis(c: _Consts, cy: np.ndarray, sy: np.ndarray) -> np.ndarray:
+    """(3 vectors, 3, N, 2) q0, q1, q2 of a foot turned to the yaw (cos cy, sin sy): with
+    the foot pitched by p about the ball, ball -> ankle = q0 + cos p q1 + sin p q2."""
+    v = c.foot_basis  # (3 vectors, 3, 1, 2): -(a0, 0, 0), -(0, a1, a2), -(0, -a2, a1)
+    q = np.empty((3, 3) + cy.shape)
+    q[:, 0] = cy * v[:, 0] + sy * v[:, 2]  # Ry v
+    q[:, 1] = v[:, 1]
+    q[:, 2] = cy * v[:, 2] - sy * v[:, 0]
+    return q
 
 
 def _yaw_vectors(c: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -193,26 +197,15 @@ def _heel_pitch(c: _Consts, hip: np.ndarray, ball: np.ndarray, cy: np.ndarray, s
     and that lets a leg of longest hip-ankle distance ``span`` (N, 2) reach its ball.
     hip, ball (3, N, 2) world; the foot's yaw as cos ``cy``, sin ``sy`` (N, 2); kfwd (3, N, 2)
     the knee's heading."""
-    flat = _flat_foot_offset(c, cy, sy)
+    q0, q1, q2 = _foot_basis(c, cy, sy)
     pitch = None
     for _ in range(iterations):
-        ankle = ball - (flat if pitch is None else _mv(_foot(cy, sy, pitch), c.a2b))
+        ankle = ball + (q0 + q1 if pitch is None else q0 + np.cos(pitch) * q1 + np.sin(pitch) * q2)
         s = knee_in_plane(c, hip, ankle, kfwd) - ankle
         lean = np.arctan2(s[0] * sy + s[2] * cy, s[1])
         pitch = np.minimum(np.maximum(lean - c.lean_rest - dorsi_max, 0.0), pitch_max)
-    # reach: a foot the leg cannot reach flat rises on its ball (toe-off) just enough. With the
-    # foot pitched by p about the ball: ankle = ball + q0 + cos p q1 + sin p q2
-    r = hip - ball
-    r[0] += cy * c.a0  # - q0 = Ry (a0, 0, 0)
-    r[2] -= sy * c.a0
-    q1 = np.empty_like(r)  # -Ry (0, a1, a2)
-    q1[0] = -(sy * c.a2)
-    q1[1] = -c.a1
-    q1[2] = -(cy * c.a2)
-    q2 = np.empty_like(r)  # -Ry (0, -a2, a1)
-    q2[0] = -(sy * c.a1)
-    q2[1] = c.a2
-    q2[2] = -(cy * c.a1)
+    # reach: a foot the leg cannot reach flat rises on its ball (toe-off) just enough
+    r = hip - ball - q0
     alpha = _add(r * q1, 0)
     beta = _add(r * q2, 0)
     gamma = 0.5 * (_add(r * r, 0) + _add(q1 * q1, 0) - span**2)
@@ -319,7 +312,8 @@ def solve_targets(dims: LegDims, root_rot: np.ndarray, root_pos: np.ndarray, flo
     any_kneel = bool((kneel > 0.0).any())
     if any_kneel and bool((kneel >= 1.0).all()):
         pitch_f = np.zeros((n, 2))
-        ankle_f = ball - _flat_foot_offset(c, cy, sy)
+        q0, q1, _ = _foot_basis(c, cy, sy)
+        ankle_f = ball + (q0 + q1)
     else:
         pitch_f = _heel_pitch(c, hip, ball, cy, sy, kdir_f, math.radians(p.dorsi_max_deg),
                               math.radians(p.heel_pitch_max_deg), span)
@@ -358,31 +352,34 @@ def solve_targets(dims: LegDims, root_rot: np.ndarray, root_pos: np.ndarray, flo
         rf = _foot(cy, sy, pitch_t)
     else:
         ankle_t, kdir = ankle_f, kdir_f
-    return two_bone_legs(c, rot, root_pos, hip_aos, ankle_t, kdir, rf, cy, sy, span)
+    return two_bone_legs(c, rot, root_pos, hip_aos, ankle_t, kdir, rf, span)
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def _frame(x_hint: np.ndarray, y: np.ndarray) -> np.ndarray:
+def _frame(x_hint: np.ndarray | None, y: np.ndarray) -> np.ndarray:
     """(3 columns, 3, N, 2) rotation whose y column is ``y`` made unit and whose x column is
-    ``x_hint`` made perpendicular to it; z = x cross y (as transforms.frame_from_axes, but
-    column first: element [c] is column c)."""
+    ``x_hint`` (None: +X) made perpendicular to it; z = x cross y (as
+    transforms.frame_from_axes, but column first: element [c] is column c)."""
     f = np.empty((3,) + y.shape)
     np.divide(y, np.maximum(_norm(y), EPS), out=f[1])
-    x = x_hint - _add(x_hint * f[1], 0) * f[1]
+    if x_hint is None:
+        x = f[1] * -f[1, 0]
+        x[0] += 1.0
+    else:
+        x = x_hint - _add(x_hint * f[1], 0) * f[1]
     np.divide(x, np.maximum(_norm(x), EPS), out=f[0])
     _cross(f[0], f[1], out=f[2])
     return f
 
 
 def two_bone_legs(c: _Consts, rot: np.ndarray, root_pos: np.ndarray, hip_aos: np.ndarray, ankle: np.ndarray,
-                  knee_dir: np.ndarray, foot_rot: np.ndarray, cy: np.ndarray, sy: np.ndarray,
-                  span: np.ndarray) -> LegSolution:
+                  knee_dir: np.ndarray, foot_rot: np.ndarray, span: np.ndarray) -> LegSolution:
     """Legs by two-bone IK: hip to ankle target, knee bending towards knee_dir (world,
-    (3, N, 2)); the foot gets foot_rot ((3, 3, N, 2), world) and the toes the yaw of cos
-    ``cy``, sin ``sy`` (N, 2). A leg extends to at most ``span`` (N, 2) m; a target further
+    (3, N, 2)); the foot gets foot_rot ((3, 3, N, 2), world: Ry(yaw) Rx(pitch), see
+    :func:`_foot`) and the toes its yaw, flat. A leg extends to at most ``span`` (N, 2) m; a target further
     away it points at. rot (3, 3, N, 1): the pelvis rotation; hip_aos (N, 2, 3) the hips."""
     n = len(root_pos)
     hip = hip_aos.transpose(2, 0, 1)
@@ -399,9 +396,7 @@ def two_bone_legs(c: _Consts, rot: np.ndarray, root_pos: np.ndarray, hip_aos: np
     # the knee bends towards knee_dir: the hinge axis (+X) is knee_dir x leg direction
     side = _cross(_add(rot * knee_dir[:, None], 0), w)
     side[0] += 1e-9
-    x_axis = np.zeros((3, 1, 1))
-    x_axis[0] = 1.0
-    f0, f1 = _frame(x_axis, w0), _frame(side, w)
+    f0, f1 = _frame(None, w0), _frame(side, w)
     hip_local = _add(f1[:, :, None] * f0[:, None], 0)  # f1 @ f0^T
     out = np.zeros((6, 3, 3, n, 2))  # the six leg joints, rows and columns first
     out[:, 0, 0] = out[:, 1, 1] = out[:, 2, 2] = 1.0
@@ -412,13 +407,10 @@ def two_bone_legs(c: _Consts, rot: np.ndarray, root_pos: np.ndarray, hip_aos: np
     thigh_rot = _mm(rot, hip_local)
     lower_rot = _mm(thigh_rot, out[1])
     out[2] = _mtm(lower_rot, foot_rot)
-    # toes: Ry(yaw); foot^T toes
-    toe = np.zeros((3, 3) + cy.shape)
-    toe[0, 0] = toe[2, 2] = cy
-    toe[0, 2] = sy
-    toe[2, 0] = -sy
-    toe[1, 1] = 1.0
-    out[4] = _mtm(foot_rot, toe)
+    # the toes: foot^T toes = Rx(pitch)^T (the foot's yaw is the toes'), from the foot's entries
+    out[4, 1, 1] = out[4, 2, 2] = foot_rot[1, 1]
+    out[4, 2, 1] = foot_rot[1, 2]
+    np.negative(foot_rot[1, 2], out=out[4, 1, 2])
     knee = hip + _mv(thigh_rot, c.thigh)
     ball = knee + _mv(lower_rot, c.shank) + _mv(foot_rot, c.a2b)
     return LegSolution(np.ascontiguousarray(out.transpose(3, 4, 0, 1, 2)), root_pos.copy(),
