@@ -287,3 +287,53 @@ def test_random_pelvis_paths_are_nan_free(geom, seed):
     # rotations stay rotations
     det = np.linalg.det(sol.local)
     assert np.abs(det - 1).max() < 1e-6
+
+
+def _knee_down_targets(n):
+    """Targets of n poses, both legs knee down (kneel weight 1), and the pelvis over them."""
+    from avatar_server.solvers.natural_legs_ik import LegTargets
+
+    rng = np.random.default_rng(3)
+    yaw = rng.normal(0, 0.3, (n, 2))
+    tg = LegTargets(rng.normal(0, 0.2, (n, 2, 2)), np.zeros((n, 2)), yaw, yaw + 0.2, np.ones((n, 2)),
+                    np.full((n, 2), 0.1))
+    rot = axis_rotation("y", rng.normal(0, 0.3, n)) @ axis_rotation("x", rng.normal(0, 0.2, n))
+    pos = np.tile([0.0, 0.45, 0.0], (n, 1)) + rng.normal(0, 0.05, (n, 3))
+    return tg, rot, pos
+
+
+def test_knee_down_poses_alone_or_beside_a_standing_one_solve_the_same(geom):
+    # all poses knee down skip the heel pitch; beside a foot-down pose they blend it away
+    from dataclasses import fields
+
+    from avatar_server.solvers.natural_legs import NaturalLegParams
+    from avatar_server.solvers.natural_legs_ik import LegDims, LegTargets, solve_targets
+
+    dims, p = LegDims(geom), NaturalLegParams()
+    tg, rot, pos = _knee_down_targets(5)
+    alone = solve_targets(dims, rot, pos, FLOOR, tg, p)
+    mixed_tg = LegTargets(*[np.concatenate([getattr(tg, f.name), getattr(tg, f.name)[:1]]) for f in fields(tg)])
+    mixed_tg.kneel[-1] = 0.0
+    mixed = solve_targets(dims, np.concatenate([rot, rot[:1]]), np.concatenate([pos, pos[:1]]), FLOOR, mixed_tg, p)
+    for f in ("local", "ball", "knee", "thigh_rot", "lower_rot", "hip"):
+        np.testing.assert_allclose(getattr(mixed, f)[:5], getattr(alone, f), atol=1e-12, err_msg=f)
+
+
+def test_toes_lie_flat_with_the_foot_heading(geom):
+    # the toes' local rotation is taken from the foot's pitch: in the world they only turn about +Y
+    pos = _walk(geom, 200)
+    pos[100:, 1] -= np.linspace(0, 0.5, 100)  # and a crouch, the heels lifting
+    _, sol, _, _, _, _ = _run(geom, pos, ctx=int(KneelStyle.FIRING))
+    foot = sol.lower_rot @ sol.local[:, :, 2]
+    toes = foot @ sol.local[:, :, 4]
+    np.testing.assert_allclose(toes[..., 1, :], np.broadcast_to([0.0, 1.0, 0.0], toes.shape[:-2] + (3,)), atol=1e-12)
+    assert np.abs(foot[..., 1, 2]).max() > 0.1  # some foot was pitched
+
+
+def test_frame_with_the_default_x_hint_is_the_frame_with_x(geom):
+    from avatar_server.solvers.natural_legs_ik import _frame
+
+    y = np.random.default_rng(1).normal(size=(3, 7, 2))
+    x = np.zeros((3, 1, 1))
+    x[0] = 1.0
+    np.testing.assert_allclose(_frame(None, y), _frame(x, y), atol=1e-15)

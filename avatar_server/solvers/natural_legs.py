@@ -251,6 +251,7 @@ class _Rules:
         self.exit_h = self.kneel_h + p.rise_exit_m
         self.crouch_h = p.crouch_height * self.stand_h
         self.step_h = p.step_min_height * self.stand_h
+        self.turn_div = max(self.turn, 1e-6)
         self._dt_alphas = (None, 0.0, 0.0, 0.0)  # (dt, velocity, fast, slow smoothing weights) of the last dt
 
     # -- geometry helpers (scalar)
@@ -555,11 +556,11 @@ class _Rules:
         # sideways sway of the pelvis (left of the heading > 0): the weight moves towards that side
         sway = self._sway(st, yaw) if gait else 0.0
         for k, f in enumerate(feet):
-            nx, nz, nyaw = self._neutral(k, hips[k], yaw, st.vx, st.vz, 0.0)
             score = 0.0
             if standing and not in_gait and not (gait and sway * (1.0 if k == 0 else -1.0) > 0.0):
+                nx, nz, nyaw = self._neutral(k, hips[k], yaw, st.vx, st.vz, 0.0)
                 score = max(math.hypot(f.x - nx, f.z - nz) / p.step_trigger_m,
-                            abs(_wrap(f.yaw - nyaw)) / max(self.turn, 1e-6))
+                            abs(_wrap(f.yaw - nyaw)) / self.turn_div)
             ax, ay, az = self._ankle(k, f, floor_y)
             reach = math.dist((ax, ay, az), hips[k]) / ((p.gait_overstretch if in_gait else p.overstretch)
                                                         * self.leg_len[k])
