@@ -306,11 +306,11 @@ def solve_targets(dims: LegDims, root_rot: np.ndarray, root_pos: np.ndarray, flo
     ball[2] = tg.ball_xz[..., 1]
     np.add(floor_y + c.ball_height, tg.lift, out=ball[1])
     kneel = tg.kneel
-    span = np.sqrt(c.span_sq + c.span_cos * np.cos(tg.bend))
+    span = dims.span(tg.bend)
     cy, sy = np.cos(tg.yaw), np.sin(tg.yaw)
     kdir_f = _yaw_vectors(np.cos(tg.knee_yaw), np.sin(tg.knee_yaw))
     any_kneel = bool((kneel > 0.0).any())
-    if any_kneel and bool((kneel >= 1.0).all()):
+    if any_kneel and bool((kneel >= 1.0).all()):  # every leg knee down: the foot-down pose is blended away
         pitch_f = np.zeros((n, 2))
         q0, q1, _ = _foot_basis(c, cy, sy)
         ankle_f = ball + (q0 + q1)
