@@ -135,3 +135,21 @@ def test_closed_form_chain_equals_the_matrix_chain(model, scale):
         np.testing.assert_allclose(f_neck, neck, atol=1e-12)
         np.testing.assert_allclose(vt1, vt1_ref, atol=1e-12)
         np.testing.assert_allclose(vt1_rot, chain[..., -1, :, :], atol=1e-12)
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-9, 0.05, 0.4])
+def test_both_rodrigues_paths_give_the_same_sums(model, scale, monkeypatch):
+    """Few points take the sine path, many the phasor path: the same sums, for one
+    skeleton and for a batch of different ones."""
+    from avatar_server.solvers import natural_spine as ns
+    from avatar_server.solvers.batch import SkeletonBatch
+
+    rng = np.random.default_rng(5)
+    tall = SpineModel(SkeletonBatch([build_skeleton(BodyDimensions(height=h)) for h in (1.5, 1.7, 1.95)]))
+    for m in (model, tall):
+        r = rng.normal(size=(40, 3, 3, 3)) * scale  # 40 candidates x 3 avatars x 3 chains
+        monkeypatch.setattr(ns, "_PHASOR_MIN", 10**9)
+        sine = ns._rodrigues_sums(m, r)
+        monkeypatch.setattr(ns, "_PHASOR_MIN", 1)
+        phasor = ns._rodrigues_sums(m, r)
+        np.testing.assert_allclose(phasor, sine, rtol=0, atol=1e-14)

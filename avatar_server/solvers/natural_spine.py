@@ -103,6 +103,16 @@ class SpineModel(SpineJoints):
         return np.stack([k, 0.5 * k * k], axis=-2)
 
     @cached_property
+    def phasor_steps(self) -> np.ndarray:
+        """(10,): half the per-joint multiplier steps the phasor path turns by (see _PHASOR_CHAIN)."""
+        return 0.5 * np.concatenate([[1.0, 1.0], self.cervical_weights, [0.0]])
+
+    @cached_property
+    def chain_offset_sums(self) -> np.ndarray:
+        """(3, 3) or (B, 3, 3): each chain's offsets summed (its sum at zero rotation)."""
+        return self.chain_offsets.sum(axis=-2)
+
+    @cached_property
     def vc7_offset(self) -> np.ndarray:
         """vc7's offset from vt1 (the last one the thoracic chain carries)."""
         return self.offsets[..., N_LUMBAR + N_THORACIC - 1, :]
@@ -162,17 +172,41 @@ def _sinc(a: np.ndarray) -> np.ndarray:
     return np.sin(a) / a
 
 
-def _rodrigues_sums(r: np.ndarray, k: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """sum_i exp(k_ci r_c) offsets_ci for C chains at once: rotation vectors r (..., C, 3),
-    multipliers k (C, 2, n) as [k, k^2 / 2], offsets (C, n, 3) or (B, C, n, 3) (zero-padded
-    rows add nothing).
+# From this many rotation vectors on, a Rodrigues sum takes the phasor path: fewer sines,
+# more calls (the crossover is at a few avatars per tick).
+_PHASOR_MIN = 100
+
+
+def _rodrigues_sums(model: SpineModel, r: np.ndarray) -> np.ndarray:
+    """sum_i exp(k_ci r_c) offsets_ci for the lumbar, thoracic and neck chains at once:
+    rotation vectors r (..., 3, 3) (chain, xyz); multipliers k and offsets from the model
+    (:attr:`SpineModel.chain_multipliers`, :attr:`SpineModel.chain_offsets`; zero-padded
+    offsets add nothing).
     Every rotation of a chain shares its axis, so a chain's sum is V0 + r x (V1 + r x V2)
     with V1 = sum sin(k t)/t o, V2 = sum (1 - cos(k t))/t^2 o (t = |r|; finite at t = 0):
     exact, and no (n, 3, 3) matrices."""
-    sinc = _sinc((norm(r)[..., None, None] * _HALVES) * k[:, :1])  # (..., C, 2, n): at k t, k t / 2
-    coef = sinc**_POWERS * k
-    v = np.matmul(coef, offsets)  # (..., C, 2, 3)
-    return offsets.sum(axis=-2) + cross(r, v[..., 0, :] + cross(r, v[..., 1, :]))
+    t = norm(r) + 1e-300
+    if r.size < 3 * _PHASOR_MIN:
+        k = model.chain_multipliers
+        sinc = _sinc((t[..., None, None] * _HALVES) * k[:, :1])  # (..., C, 2, n): at k t, k t / 2
+        coef = sinc**_POWERS * k
+        v = np.matmul(coef, model.chain_offsets)  # (..., C, 2, 3)
+    else:
+        # Many points: e^(i k t / 2) by a running product of each chain's per-joint phasors
+        # (a few distinct sines per point instead of 2 n), then one matrix product per chain.
+        z = np.cumprod(np.exp(1j * (t[..., _PHASOR_CHAIN] * model.phasor_steps))[..., _PHASOR_GATHER], axis=-1)
+        s2 = z.imag * (2.0 / t)[..., None]  # 2 sin(k t / 2) / t
+        lead = z.shape[:-2]
+        coef = np.empty((3,) + lead + (2, N_THORACIC))  # chain first, for one product per chain
+        cz = np.moveaxis(coef, 0, -3)
+        cz[..., 0, :] = s2 * z.real  # sin(k t) / t
+        cz[..., 1, :] = 0.5 * s2 * s2  # (1 - cos(k t)) / t^2
+        off = model.chain_offsets
+        if off.ndim == 3:
+            v = np.moveaxis(np.matmul(coef.reshape(3, -1, N_THORACIC), off).reshape((3,) + lead + (2, 3)), 0, -3)
+        else:
+            v = np.matmul(cz, off)
+    return model.chain_offset_sums + cross(r, v[..., 0, :] + cross(r, v[..., 1, :]))
 
 
 def _rotvec_of_unit_quat(q: np.ndarray) -> np.ndarray:
@@ -195,8 +229,8 @@ def _trunk_points(model: SpineModel, trunk: np.ndarray, head_rel_q: np.ndarray):
     q_lum = q[..., 0, :]
     q_vt1 = quat_multiply(q_lum, q[..., 1, :])
     neck = _rotvec_of_unit_quat(quat_multiply(q_vt1 * _CONJ, head_rel_q))
-    sums = _rodrigues_sums(np.concatenate([trunk, neck[..., None, :]], axis=-2), model.chain_multipliers,
-                           model.chain_offsets)  # (..., 3, 3): lumbar, thoracic, neck, each in its base frame
+    sums = _rodrigues_sums(model, np.concatenate([trunk, neck[..., None, :]], axis=-2))
+    # sums (..., 3, 3): lumbar, thoracic, neck, each in its base frame
     # the thoracic sum turned from vl1's frame, the neck's from vt1's
     carry = np.concatenate([q_lum[..., None, :], q_vt1[..., None, :]], axis=-2)
     u = carry[..., 1:]
@@ -207,6 +241,14 @@ def _trunk_points(model: SpineModel, trunk: np.ndarray, head_rel_q: np.ndarray):
 
 
 _HALF_TURNS = np.array([[0.5 * N_LUMBAR], [0.5 * N_THORACIC]])
+# phasor path: the per-joint step of each chain's multiplier is 1 for the lumbar and thoracic
+# joints and the cervical weights for the neck; _PHASOR_CHAIN picks each step's chain,
+# _PHASOR_GATHER lays the steps out as (chain, joint), padding on the last entry (step 0)
+_PHASOR_CHAIN = np.array([0, 1] + [2] * len(CERVICAL) + [0])
+_PHASOR_GATHER = np.full((3, N_THORACIC), 2 + len(CERVICAL))
+_PHASOR_GATHER[0, :N_LUMBAR] = 0
+_PHASOR_GATHER[1, :] = 1
+_PHASOR_GATHER[2, :len(CERVICAL)] = np.arange(2, 2 + len(CERVICAL))
 _HALVES = np.array([[1.0], [0.5]])
 _POWERS = np.array([[1], [2]])
 _CONJ = np.array([1.0, -1.0, -1.0, -1.0])
@@ -249,37 +291,43 @@ def solve_spine_natural(
 
     # unknowns: per-segment lumbar bend (x, z); thoracic = ratio * lumbar + its own (x, z);
     # start: the even bend that turns the straight spine's chord onto the target
-    rest_chord = _trunk_points(model, np.zeros((b, 2, 3)), head_rel_q)[0]
+    # (at zero trunk bend vt1 is the root's frame and the neck takes the head's whole rotation)
+    straight = np.zeros((b, 3, 3))
+    straight[:, 2] = _rotvec_of_unit_quat(head_rel_q)
+    sums = _rodrigues_sums(model, straight)
+    rest_chord = sums[:, 0] + sums[:, 1] + sums[:, 2]
     axis = cross(rest_chord, target)
     sin = norm(axis)[:, None] + 1e-300
     start = axis * (np.arctan2(sin, np.sum(rest_chord * target, axis=-1, keepdims=True)) / sin)
     x = np.zeros((b, 4))
     x[:, :2] = start[:, ::2] / np.asarray(model.bend_gain)[..., None]
 
-    def residual(x: np.ndarray) -> np.ndarray:
-        """Residuals (..., B, 5) for unknowns x (..., B, 4): many candidates in one call."""
-        pos = _trunk_points(model, rotvecs(x), head_rel_q)[0]
+    def residual(x: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+        """Residuals (5, B, 5) for the candidates x (5, B, 4) (a point and its probes), and
+        the point's chain (what :func:`_trunk_points` gives besides the skull base)."""
+        pos, to_vt1, q_vt1, neck = _trunk_points(model, rotvecs(x), head_rel_q)
         prior = p.prior_weight_m * x[..., 2:]  # keep the thoracic bend near its share
-        return np.concatenate([pos - target, prior], axis=-1)
+        return np.concatenate([pos - target, prior], axis=-1), (to_vt1[0], q_vt1[0], neck[0])
 
     # Each step costs one evaluation of five points: the new point and its four finite-
     # difference probes, so an accepted step already has the next Jacobian. A step that
     # does not lower the residual is refused and retried at a quarter of its length.
-    r = residual(x[None] + _PROBES[:, None])  # (5, B, 5)
+    r, kept = residual(x[None] + _PROBES[:, None])  # (5, B, 5)
     scale = np.ones((b, 1))
     for _ in range(p.iterations):
         jac = np.moveaxis((r[1:] - r[0]) / _EPS, 0, -1)  # (B, 5, 4)
         jt = np.swapaxes(jac, 1, 2)
         step = np.linalg.solve(jt @ jac + p.damping * _EYE4, -(jt @ r[0][..., None]))[..., 0]
         x_new = x + scale * step
-        r_new = residual(x_new[None] + _PROBES[:, None])
+        r_new, new = residual(x_new[None] + _PROBES[:, None])
         improved = np.sum(r_new[0] ** 2, axis=-1) < np.sum(r[0] ** 2, axis=-1)
         x = np.where(improved[:, None], x_new, x)
         r = np.where(improved[None, :, None], r_new, r)
+        kept = tuple(np.where(improved[:, None], a, k) for a, k in zip(new, kept, strict=True))
         scale = np.where(improved[:, None], 1.0, 0.25 * scale)
 
     trunk = rotvecs(x)
-    _, to_vt1, q_vt1, neck_rv = _trunk_points(model, trunk, head_rel_q)
+    to_vt1, q_vt1, neck_rv = kept
     nl = N_LUMBAR
     nc = len(model.cervical_weights)
     rv = np.empty((b, 2 + nc + 1, 3))
