@@ -109,11 +109,11 @@ def reference_sizes(quats: np.ndarray, roots: np.ndarray) -> tuple[float, float]
 # --- one run -----------------------------------------------------------------------------------
 
 
-def make_config(n_avatars: int, rate_hz: float, solver: str) -> Config:
+def make_config(n_avatars: int, rate_hz: float, solver: str, solve_on: str = "thread") -> Config:
     avatars = tuple(AvatarConfig(f"walker{i}", SourceConfig("recording", WALK, seek_s=i * 0.9), solver)
                     for i in range(n_avatars))
     return Config(server=ServerConfig(host="127.0.0.1", port=0), avatars=avatars,
-                  tick=TickConfig(rate_hz=rate_hz), limits=LimitsConfig(max_clients=1000))
+                  tick=TickConfig(rate_hz=rate_hz, solve_on=solve_on), limits=LimitsConfig(max_clients=1000))
 
 
 async def run_one(cfg: Config, n_clients: int, seconds: float, warmup_s: float = 1.5) -> dict:
@@ -164,12 +164,14 @@ def main(argv=None) -> int:
     p.add_argument("--rate", type=float, default=120.0, help="tick rate asked for (Hz)")
     p.add_argument("--seconds", type=float, default=8.0, help="measured seconds per client count")
     p.add_argument("--solver", default="natural")
+    p.add_argument("--solve-on", default="thread", choices=("thread", "loop"), help="[tick] solve_on")
     args = p.parse_args(argv)
     if max(args.clients) > 500 or args.seconds > 60:
         p.error("bounded: at most 500 clients and 60 s per run")
-    cfg = make_config(args.avatars, args.rate, args.solver)
+    cfg = make_config(args.avatars, args.rate, args.solver, args.solve_on)
     cfg = replace(cfg, server=replace(cfg.server, log_level="warning"))
-    print(f"{args.avatars} avatars ({args.solver}, one batch), tick rate asked {args.rate:g} Hz, "
+    print(f"{args.avatars} avatars ({args.solver}, one batch, solved on the {args.solve_on}), "
+          f"tick rate asked {args.rate:g} Hz, "
           f"{args.seconds:g} s per run, clients in a separate process, loopback\n")
     print(f"{'clients':>7} {'p50 ms':>8} {'p99 ms':>8} {'ticks/s':>8} {'lost':>6} {'drops':>6} "
           f"{'cpu ms/avatar-frame':>20} {'solve ms/tick':>14}")

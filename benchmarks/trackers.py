@@ -136,7 +136,8 @@ def _emulate(conn, record_hz: float) -> None:
 STAGES = ("transport", "parse", "to solve", "solve", "publish", "total", "in-flight", "added")
 
 
-def bench_latency(seconds: float, solver: str, rate_hz: float, record_hz: float = 120.0) -> dict[str, np.ndarray]:
+def bench_latency(seconds: float, solver: str, rate_hz: float, record_hz: float = 120.0,
+                  solve_on: str = "thread") -> dict[str, np.ndarray]:
     """Per solved frame, the stages of :data:`STAGES` in ms (see the module docstring)."""
     import asyncio
     import multiprocessing
@@ -151,7 +152,8 @@ def bench_latency(seconds: float, solver: str, rate_hz: float, record_hz: float 
     child.start()
     port = conn.recv()
     cfg = config_from_dict({
-        "server": {"port": 0, "shutdown_timeout_s": 1.0}, "tick": {"rate_hz": rate_hz, "policy": "input"},
+        "server": {"port": 0, "shutdown_timeout_s": 1.0},
+        "tick": {"rate_hz": rate_hz, "policy": "input", "solve_on": solve_on},
         "avatar": [{"name": "bench", "solver": solver, "source": {"calibration": str(REC_PATH), "devices": [{
             "kind": "fastrak", "port": port, "origin_m": list(ORIGIN), "startup_time_scale": 0.05,
             "stations": {"1": "head", "2": "pelvis", "3": "left_hand", "4": "right_hand"}}]}}]}, None)
@@ -213,6 +215,8 @@ def main() -> None:
     ap.add_argument("--latency-s", type=float, default=10.0, help="seconds of latency per solver (0: skip)")
     ap.add_argument("--solvers", default="paper,natural")
     ap.add_argument("--rate-hz", type=float, default=120.0, help="the daemon's tick rate cap (its default: 120)")
+    ap.add_argument("--solve-on", default="thread", choices=("thread", "loop"),
+                    help="where the daemon solves ([tick] solve_on)")
     ap.add_argument("--record-hz", type=float, default=120.0,
                     help="the emulated FASTRAK's records per second (the device: 120); lower leaves the solver idle "
                          "between records, to see the device path without solves in flight")
@@ -231,9 +235,10 @@ def main() -> None:
     if args.latency_s <= 0:
         return
     for solver in args.solvers.split(","):
-        lat = bench_latency(args.latency_s, solver, args.rate_hz, args.record_hz)
+        lat = bench_latency(args.latency_s, solver, args.rate_hz, args.record_hz, args.solve_on)
         print(f"\nrecord last byte -> frame handed to the broadcaster ({solver} solver, FASTRAK in a child "
               f"process on a pty at {args.record_hz:g} records/s, tick rate {args.rate_hz:g} Hz, "
+              f"solved on the {args.solve_on}, "
               f"{len(lat['total'])} frames)")
         print(f"{'ms':<14} {'p50':>8} {'p90':>8} {'p99':>8} {'max':>8}")
         for name, v in lat.items():

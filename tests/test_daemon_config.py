@@ -63,6 +63,7 @@ log_format = "json"
 [tick]
 rate_hz = 90
 policy = "fixed"
+solve_on = "loop"
 [record]
 path = "sessions/{{avatar}}.avrec"
 [limits]
@@ -84,7 +85,7 @@ loop = false
 seek_s = 1.5
 """))
     assert cfg.server.port == 9000 and cfg.server.pid_file == tmp_path / "run" / "avatar.pid"
-    assert cfg.tick.rate_hz == 90 and cfg.tick.policy == "fixed"
+    assert cfg.tick.rate_hz == 90 and cfg.tick.policy == "fixed" and cfg.tick.solve_on == "loop"
     assert cfg.record.path == tmp_path / "sessions" / "{avatar}.avrec"
     assert cfg.limits.max_clients == 10 and cfg.auth.origins == ("https://lab.example",)
     a = cfg.avatars[0]
@@ -96,6 +97,7 @@ seek_s = 1.5
     ("[server]\nport = 70000\n", "server.port", "an integer from 0 to 65535"),
     ("[server]\nprot = 1\n", "server.prot", "unknown key"),
     ("[tick]\npolicy = \"sometimes\"\n", "tick.policy", "one of input, fixed"),
+    ("[tick]\nsolve_on = \"gpu\"\n", "tick.solve_on", "one of thread, loop"),
     ("[tick]\nrate_hz = 0\n", "tick.rate_hz", "a number > 0"),
     ("[auth]\ntoken = \"short\"\n", "auth.token", "at least 8 characters"),
     ("[limits]\nmax_clients = \"many\"\n", "limits.max_clients", "an integer"),

@@ -245,6 +245,29 @@ def test_healthz_and_metrics_on_the_websocket_port():
     asyncio.run(main())
 
 
+def test_solving_on_the_event_loop_serves_the_same_stream():
+    """[tick] solve_on = "loop": the solve runs on the event loop's thread and clients get
+    every avatar's frames in order."""
+    async def main():
+        cfg = make_config()
+        cfg = replace(cfg, tick=replace(cfg.tick, solve_on="loop"))
+        async with running(cfg) as srv:
+            async with connect(url(srv), compression=None) as ws:
+                dec = ClientDecoder()
+                seqs, frames = [], {}
+                for _ in range(10):
+                    m = await recv_until(ws, dec, lambda m: isinstance(m, FrameMessage))
+                    seqs.append(m.seq)
+                    for a in m.avatars:
+                        frames.setdefault(a.avatar_id, []).append(a.frame)
+                assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+                assert set(frames) == {0, 1}
+                assert all(f == sorted(f) and len(set(f)) == len(f) for f in frames.values())
+                assert srv.loop.cfg.solve_on == "loop"
+
+    asyncio.run(main())
+
+
 def test_subscribe_to_some_avatars_at_a_lower_rate():
     async def main():
         async with running(make_config()) as srv:

@@ -28,6 +28,7 @@ from ..solvers import DEFAULT_SOLVER, SOLVERS
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 TICK_POLICIES = ("input", "fixed")
+SOLVE_ON = ("thread", "loop")
 LOG_FORMATS = ("text", "json")
 LOG_LEVELS = ("debug", "info", "warning", "error")
 
@@ -116,10 +117,13 @@ class AvatarConfig:
 @dataclass(frozen=True)
 class TickConfig:
     """When the solve loop runs. policy "input": as soon as new samples arrived, at most
-    rate_hz; "fixed": at rate_hz on the clock. Missed ticks are skipped, never queued."""
+    rate_hz; "fixed": at rate_hz on the clock. Missed ticks are skipped, never queued.
+    solve_on "thread": solve and encode on a worker thread (the event loop keeps serving
+    sockets meanwhile); "loop": on the event loop's own thread (no thread hand-offs)."""
 
     rate_hz: float = 120.0
     policy: str = "input"
+    solve_on: str = "thread"
 
 
 @dataclass(frozen=True)
@@ -361,7 +365,8 @@ def _server(t: _Table, base: Path) -> ServerConfig:
 
 def _tick(t: _Table) -> TickConfig:
     out = TickConfig(t.number("rate_hz", 120.0, low=0.0, high=1000.0, low_open=True),
-                     t.string("policy", "input", TICK_POLICIES))
+                     t.string("policy", "input", TICK_POLICIES),
+                     t.string("solve_on", "thread", SOLVE_ON))
     t.done()
     return out
 

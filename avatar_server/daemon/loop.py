@@ -3,8 +3,9 @@
 Each tick (docs/config.md, [tick]): copy the newest sample of every sensor
 (:meth:`Scene.snapshot`, on the event loop's thread), solve every group in one batched
 call and encode every avatar's pose once, all avatars in one encoder call (on one worker
-thread, so sockets keep being served while numpy runs), then give the :class:`Tick` to
-the broadcaster. With policy
+thread, so sockets keep being served while numpy runs; or, with ``solve_on = "loop"``, on
+the loop's own thread, which saves the two thread hand-offs and the contention for the
+GIL between them), then give the :class:`Tick` to the broadcaster. With policy
 "input" a tick starts as soon as new samples arrived, at most ``rate_hz`` times a
 second on average (:mod:`.pacing`); with "fixed" it runs on a ``rate_hz`` clock. A tick
 that cannot start on time because the previous solve overran is skipped, never queued.
@@ -107,8 +108,11 @@ class SolveLoop:
         t0 = time.perf_counter()
         self._solving = True
         try:
-            solved, frames = await asyncio.get_running_loop().run_in_executor(
-                self._executor, self._solve_and_encode, inputs)
+            if self.cfg.solve_on == "loop":
+                solved, frames = self._solve_and_encode(inputs)
+            else:
+                solved, frames = await asyncio.get_running_loop().run_in_executor(
+                    self._executor, self._solve_and_encode, inputs)
             self.metrics.solve_s.observe(time.perf_counter() - t0)
             self.seq += 1
             tick = Tick(self.seq, self.clock(), tuple(frames))
