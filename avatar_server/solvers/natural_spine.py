@@ -30,7 +30,15 @@ from ..transforms import (
     quat_multiply,
     rotvec_from_matrix,
 )
-from .spine import CERVICAL, SpineJoints
+from .spine import (
+    CERVICAL,
+    SpineJoints,
+    shared_axis_coefficients,
+    shared_axis_multipliers,
+    shared_axis_sums,
+    sinc,
+    turn_between,
+)
 
 N_LUMBAR = 5
 N_THORACIC = 12
@@ -100,7 +108,7 @@ class SpineModel(SpineJoints):
         k[0, :N_LUMBAR] = np.arange(1, N_LUMBAR + 1)
         k[1] = np.arange(1, N_THORACIC + 1)
         k[2, :len(CERVICAL)] = self.cervical_cumulative
-        return np.stack([k, 0.5 * k * k], axis=-2)
+        return shared_axis_multipliers(k)
 
     @cached_property
     def phasor_steps(self) -> np.ndarray:
@@ -165,13 +173,6 @@ def _skull_base(model: SpineModel, chain: np.ndarray, head_rel: np.ndarray) -> t
     return pos, neck_rv
 
 
-def _sinc(a: np.ndarray) -> np.ndarray:
-    """sin(a) / a for a >= 0, 1 at 0 (sin(x) is x exactly for x this small); np.sinc costs
-    ten times more calls."""
-    a = a + 1e-300
-    return np.sin(a) / a
-
-
 # From this many rotation vectors on, a Rodrigues sum takes the phasor path: fewer sines,
 # more calls (the crossover is at a few avatars per tick).
 _PHASOR_MIN = 100
@@ -182,15 +183,10 @@ def _rodrigues_sums(model: SpineModel, r: np.ndarray) -> np.ndarray:
     rotation vectors r (..., 3, 3) (chain, xyz); multipliers k and offsets from the model
     (:attr:`SpineModel.chain_multipliers`, :attr:`SpineModel.chain_offsets`; zero-padded
     offsets add nothing).
-    Every rotation of a chain shares its axis, so a chain's sum is V0 + r x (V1 + r x V2)
-    with V1 = sum sin(k t)/t o, V2 = sum (1 - cos(k t))/t^2 o (t = |r|; finite at t = 0):
-    exact, and no (n, 3, 3) matrices."""
+    Every rotation of a chain shares its axis (spine.py: sums of rotations that share an axis)."""
     t = norm(r) + 1e-300
     if r.size < 3 * _PHASOR_MIN:
-        k = model.chain_multipliers
-        sinc = _sinc((t[..., None, None] * _HALVES) * k[:, :1])  # (..., C, 2, n): at k t, k t / 2
-        coef = sinc**_POWERS * k
-        v = np.matmul(coef, model.chain_offsets)  # (..., C, 2, 3)
+        v = np.matmul(shared_axis_coefficients(t, model.chain_multipliers), model.chain_offsets)  # (..., C, 2, 3)
     else:
         # Many points: e^(i k t / 2) by a running product of each chain's per-joint phasors
         # (a few distinct sines per point instead of 2 n), then one matrix product per chain.
@@ -206,7 +202,7 @@ def _rodrigues_sums(model: SpineModel, r: np.ndarray) -> np.ndarray:
             v = np.moveaxis(np.matmul(coef.reshape(3, -1, N_THORACIC), off).reshape((3,) + lead + (2, 3)), 0, -3)
         else:
             v = np.matmul(cz, off)
-    return model.chain_offset_sums + cross(r, v[..., 0, :] + cross(r, v[..., 1, :]))
+    return shared_axis_sums(r, v, model.chain_offset_sums)
 
 
 def _rotvec_of_unit_quat(q: np.ndarray) -> np.ndarray:
@@ -225,7 +221,7 @@ def _trunk_points(model: SpineModel, trunk: np.ndarray, head_rel_q: np.ndarray):
     for vt1 plus vt1's turned :attr:`SpineModel.vc7_offset`, vt1's (w, x, y, z) rotation
     (..., 4) relative to the root, and the neck's rotation vector (..., 3) in vt1's frame."""
     t = norm(trunk)[..., None] * _HALF_TURNS
-    q = np.concatenate([np.cos(t), _HALF_TURNS * _sinc(t) * trunk], axis=-1)  # vl1 / vl5, vt1 / vl1
+    q = np.concatenate([np.cos(t), _HALF_TURNS * sinc(t) * trunk], axis=-1)  # vl1 / vl5, vt1 / vl1
     q_lum = q[..., 0, :]
     q_vt1 = quat_multiply(q_lum, q[..., 1, :])
     neck = _rotvec_of_unit_quat(quat_multiply(q_vt1 * _CONJ, head_rel_q))
@@ -249,8 +245,6 @@ _PHASOR_GATHER = np.full((3, N_THORACIC), 2 + len(CERVICAL))
 _PHASOR_GATHER[0, :N_LUMBAR] = 0
 _PHASOR_GATHER[1, :] = 1
 _PHASOR_GATHER[2, :len(CERVICAL)] = np.arange(2, 2 + len(CERVICAL))
-_HALVES = np.array([[1.0], [0.5]])
-_POWERS = np.array([[1], [2]])
 _CONJ = np.array([1.0, -1.0, -1.0, -1.0])
 
 
@@ -296,9 +290,7 @@ def solve_spine_natural(
     straight[:, 2] = _rotvec_of_unit_quat(head_rel_q)
     sums = _rodrigues_sums(model, straight)
     rest_chord = sums[:, 0] + sums[:, 1] + sums[:, 2]
-    axis = cross(rest_chord, target)
-    sin = norm(axis)[:, None] + 1e-300
-    start = axis * (np.arctan2(sin, np.sum(rest_chord * target, axis=-1, keepdims=True)) / sin)
+    start = turn_between(rest_chord, target)
     x = np.zeros((b, 4))
     x[:, :2] = start[:, ::2] / np.asarray(model.bend_gain)[..., None]
 

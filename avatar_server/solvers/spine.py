@@ -19,7 +19,7 @@ from functools import cached_property
 import numpy as np
 
 from ..skeleton import Skeleton
-from ..transforms import matrix_from_rotvec, normalize, rotation_between, rotvec_from_matrix, swing_twist
+from ..transforms import cross, matrix_from_rotvec, norm, normalize, swing_twist
 
 LUMBAR_THORACIC = ("vl5", "vl4", "vl3", "vl2", "vl1") + tuple(f"vt{i}" for i in range(12, 0, -1))
 CERVICAL = ("vc7", "vc6", "vc5", "vc4", "vc3", "vc2", "vc1")
@@ -68,6 +68,15 @@ class SpineGeometry(SpineJoints):
         return np.array(nxt + [neck])
 
     @cached_property
+    def lever_sum(self) -> np.ndarray:
+        return self.lever_offsets.sum(axis=0)
+
+    @cached_property
+    def lever_sum_to_vt1(self) -> np.ndarray:
+        """The offsets up to vt1's joint (all but the neck) summed."""
+        return self.lever_offsets[:-1].sum(axis=0)
+
+    @cached_property
     def gain(self) -> float:
         """How far the vl5->skullbase chord turns per radian of per-segment bend."""
         beta = 1e-3
@@ -77,17 +86,57 @@ class SpineGeometry(SpineJoints):
         return float(ang / beta)
 
 
-def segment_powers(rotvec: np.ndarray, n: int) -> np.ndarray:
-    """(B, n, 3, 3): rotations k * rotvec for k = 1..n (one segment's rotation applied k times)."""
-    k = np.arange(1, n + 1, dtype=float)
-    return matrix_from_rotvec(rotvec[:, None, :] * k[None, :, None])
-
-
 def chord(geom: SpineGeometry, rotvec: np.ndarray) -> np.ndarray:
     """(B, 3) vl5 -> skullbase vector in the root frame when every lumbar/thoracic
     segment has local rotation exp(rotvec) and the neck is at rest."""
-    powers = segment_powers(rotvec, len(LUMBAR_THORACIC))
-    return np.einsum("bkij,kj->bi", powers, geom.lever_offsets)
+    v = np.matmul(shared_axis_coefficients(norm(rotvec)[:, None], _MULTIPLIERS), geom.lever_offsets)[:, 0]
+    return shared_axis_sums(rotvec, v, geom.lever_sum)
+
+
+# --- sums of rotations that share an axis -------------------------------------------------
+# A chain whose joints turn about one axis (every segment the same rotation, or multiples
+# of one) carries offsets o_i by exp(k_i r): sum_i exp(k_i r) o_i = O + r x (V1 + r x V2)
+# with O = sum o_i, V1 = sum sin(k_i t)/t o_i, V2 = sum (1 - cos(k_i t))/t^2 o_i, t = |r|
+# (Rodrigues' formula summed): exact, finite at t = 0, and no (n, 3, 3) matrices.
+
+_HALVES = np.array([[1.0], [0.5]])
+_POWERS = np.array([[1], [2]])
+
+
+def sinc(a: np.ndarray) -> np.ndarray:
+    """sin(a) / a for a >= 0, 1 at 0 (sin(x) is x exactly for x this small); np.sinc costs
+    ten times more calls."""
+    a = a + 1e-300
+    return np.sin(a) / a
+
+
+def shared_axis_multipliers(k: np.ndarray) -> np.ndarray:
+    """(C, 2, n) for multipliers k (C, n): [k, k^2 / 2], what :func:`shared_axis_coefficients` takes."""
+    return np.stack([k, 0.5 * k * k], axis=-2)
+
+
+def shared_axis_coefficients(t: np.ndarray, multipliers: np.ndarray) -> np.ndarray:
+    """(..., C, 2, n): [sin(k t)/t, (1 - cos(k t))/t^2] for angles t (..., C) and
+    :func:`shared_axis_multipliers` (C, 2, n); the V1, V2 weights of the offsets."""
+    s = sinc((t[..., None, None] * _HALVES) * multipliers[:, :1])  # at k t and k t / 2
+    return s**_POWERS * multipliers
+
+
+def shared_axis_sums(r: np.ndarray, v: np.ndarray, offset_sums: np.ndarray) -> np.ndarray:
+    """O + r x (V1 + r x V2) for rotation vectors r (..., 3), v = [V1, V2] (..., 2, 3)."""
+    return offset_sums + cross(r, v[..., 0, :] + cross(r, v[..., 1, :]))
+
+
+def turn_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) of the shortest turns taking directions a onto b (zero
+    for parallel or opposite ones)."""
+    axis = cross(a, b)
+    s = norm(axis)[..., None] + 1e-300
+    return axis * (np.arctan2(s, np.sum(a * b, axis=-1, keepdims=True)) / s)
+
+
+_MULTIPLIERS = shared_axis_multipliers(np.arange(1.0, len(LUMBAR_THORACIC) + 1)[None])
+_ENDS = np.array([[1.0], [len(LUMBAR_THORACIC)]])
 
 
 def solve_spine_paper(
@@ -115,19 +164,20 @@ def solve_spine_paper(
     rv[:, 1] = twist / n
     # initial bend: the rotation from the rest chord to the target, spread by the gain
     c = geom.lever_offsets.sum(axis=0)
-    delta = rotvec_from_matrix(rotation_between(np.broadcast_to(c, target.shape), target))
+    delta = turn_between(np.broadcast_to(c, target.shape), target)
     rv[:, [0, 2]] += delta[:, [0, 2]] / geom.gain
     for _ in range(SPINE_ITERATIONS):
         c = chord(geom, rv)
-        delta = rotvec_from_matrix(rotation_between(c, target))
+        delta = turn_between(c, target)
         rv[:, [0, 2]] += delta[:, [0, 2]] / geom.gain
 
-    powers = segment_powers(rv, n)
-    local_rot[:, geom.lt_index] = powers[:, :1]
+    m = matrix_from_rotvec(rv[:, None, :] * _ENDS)  # one segment's rotation, and all 17 (vt1's)
+    local_rot[:, geom.lt_index] = m[:, :1]
     local_rot[:, geom.cervical_index] = np.eye(3)
-    vt1_rot = root_rot @ powers[:, -1]
+    vt1_rot = root_rot @ m[:, 1]
     # cervical joints are identity, so vc1's world rotation is vt1's
     local_rot[:, geom.skullbase] = np.swapaxes(vt1_rot, -1, -2) @ head_rot
-    vt1_in_root = geom.vl5_offset + np.einsum("bkij,kj->bi", powers[:, :-1], geom.lever_offsets[:-1])
+    v = np.matmul(shared_axis_coefficients(norm(rv)[:, None], _MULTIPLIERS[..., :-1]), geom.lever_offsets[:-1])
+    vt1_in_root = geom.vl5_offset + shared_axis_sums(rv, v[:, 0], geom.lever_sum_to_vt1)
     vt1_pos = root_pos + np.einsum("bij,bj->bi", root_rot, vt1_in_root)
     return vt1_rot, vt1_pos
