@@ -137,22 +137,52 @@ def quat_from_matrix(m: np.ndarray) -> np.ndarray:
     """Unit quaternions (w, x, y, z) with w >= 0 from rotation matrices (..., 3, 3).
 
     Shepperd's method: of the four ways to recover the quaternion, use the one
-    built on its largest component (all four computed, one selected per matrix).
+    built on its largest component. The ten sums the four ways share are computed
+    once; w is the largest for nearly every joint rotation, so those rows are taken as
+    they are and only the others choose their way (by argmax, the first largest).
     """
     m = np.asarray(m, dtype=float)
-    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
-    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
-    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    # 4 * q_i * q_j for each candidate row (largest of w, x, y, z): the 10 distinct values
-    # in one stack (the same arithmetic as four rows, bit for bit)
-    d0, d1, d2, d3 = 1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22
-    a, b, c = m21 - m12, m02 - m20, m10 - m01
-    e, f, g = m01 + m10, m02 + m20, m12 + m21
-    cand = np.stack([d0, a, b, c, a, d1, e, f, b, e, d2, g, c, f, g, d3], -1).reshape(m.shape[:-2] + (4, 4))
-    k = np.argmax(np.stack([d0, d1, d2, d3], -1), axis=-1)
-    q = np.take_along_axis(cand, k[..., None, None], axis=-2)[..., 0, :]
-    q = q / np.maximum(norm(q, keepdims=True), EPS)
-    return np.where(q[..., :1] < 0, -q, q)
+    flat = m.reshape(-1, 9)
+    n = len(flat)
+    # one transposed copy: the sums below then run over contiguous rows
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = flat.T.copy()
+    # 4 q_i q_j of the four candidate rows (largest of w, x, y, z): rows of v, w's row first
+    v = np.empty((10, n))
+    d0, a, b, c, d1, d2, d3, e, f, g = v
+    t, u = np.add(1.0, m00), np.subtract(1.0, m00)
+    np.add(np.add(t, m11, out=d0), m22, out=d0)  # 4 w^2, with w's row (d0, a, b, c) = 4 w q
+    np.subtract(np.subtract(t, m11, out=d1), m22, out=d1)  # 4 x^2
+    np.subtract(np.add(u, m11, out=d2), m22, out=d2)  # 4 y^2
+    np.add(np.subtract(u, m11, out=d3), m22, out=d3)  # 4 z^2
+    np.subtract(m21, m12, out=a)
+    np.subtract(m02, m20, out=b)
+    np.subtract(m10, m01, out=c)
+    np.add(m01, m10, out=e)
+    np.add(m02, m20, out=f)
+    np.add(m12, m21, out=g)
+    w_first = d0 >= d1
+    w_first &= d0 >= d2
+    w_first &= d0 >= d3
+    q = v[:4]  # (4, n): w's rows in place
+    other = np.flatnonzero(~w_first)  # also NaN sums, which argmax resolves as before
+    if len(other):
+        k = v[_QFM_DIAG[:, None], other].argmax(axis=0)
+        q[:, other] = v[_QFM_ROWS[k].T, other]
+    sq = q * q
+    s = np.add(sq[0], sq[2], out=sq[0])  # the squares summed in the order np.einsum adds them
+    s += np.add(sq[1], sq[3], out=sq[1])
+    np.sqrt(s, out=s)
+    np.copyto(s, EPS, where=s < EPS)  # max(norm, EPS), NaN staying NaN
+    np.negative(s, out=s, where=q[0] < 0)  # w >= 0: q / -norm is exactly -(q / norm)
+    out = np.empty((n, 4))
+    np.divide(q, s, out=out.T)
+    return out.reshape(m.shape[:-2] + (4,))
+
+
+_QFM_DIAG = np.array([0, 4, 5, 6])
+"""quat_from_matrix: the rows of 4 w^2, 4 x^2, 4 y^2, 4 z^2 among its ten sums."""
+_QFM_ROWS = np.array([[0, 1, 2, 3], [1, 4, 7, 8], [2, 7, 5, 9], [3, 8, 9, 6]])
+"""quat_from_matrix: for the largest component k, the rows of its four values 4 q_k (w, x, y, z)."""
 
 
 def quat_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
