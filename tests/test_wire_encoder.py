@@ -33,13 +33,11 @@ FRAMES = 120  # ticks per recording
 SOLVED = 400  # frames solved from the start of each recording
 
 # every path for several avatars (one avatar alone is all-Python: StreamEncoder below): one avatar
-# at a time with array packing, the array walk with expanded products or component by component,
-# a level's snaps one by one or on arrays
+# at a time with array packing, the array walk with a level's snaps one by one or on arrays
 PATHS = {
     "per-avatar quantize": {"WALK_MIN_AVATARS": 1000},
-    "walk, expanded, scalar snaps": {"WALK_MIN_AVATARS": 1, "WIDE_AVATARS": 1000, "SCALAR_SNAPS": 1000},
-    "walk, expanded, array snaps": {"WALK_MIN_AVATARS": 1, "WIDE_AVATARS": 1000, "SCALAR_SNAPS": 0},
-    "walk, wide": {"WALK_MIN_AVATARS": 1, "WIDE_AVATARS": 1, "SCALAR_SNAPS": 0},
+    "walk, scalar snaps": {"WALK_MIN_AVATARS": 1, "SCALAR_SNAPS": 1000},
+    "walk, array snaps": {"WALK_MIN_AVATARS": 1, "SCALAR_SNAPS": 0},
 }
 
 

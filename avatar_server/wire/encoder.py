@@ -24,7 +24,7 @@ import numpy as np
 from ..transforms import quat_from_matrix
 from .codec import ABSOLUTE_CODE, _ages, _flags, pack_section
 from .messages import AGE_UNKNOWN_MS, N_SENSORS, AvatarFrame
-from .quantize import INV_SQRT2, QMUL_INDEX, QMUL_SIGN, Quantization, pack_rows, snap, snap_rows
+from .quantize import INV_SQRT2, QMUL_INDEX, QMUL_SIGN, Quantization, pack_rows, snap, snap_columns
 
 DEFAULT_MAX_ERROR_M = 1e-3
 """The encoder's bound on every decoded joint's world position error (1 mm)."""
@@ -66,7 +66,7 @@ class Section:
     def __init__(self, avatar_id: int, frame: int, key: bytes, delta: bytes | None, encoder) -> None:
         self.avatar_id, self.frame, self.key, self.delta = avatar_id, frame, key, delta
         self._encoder = encoder  # anything with delta_between(base_frame, frame) -> bytes | None
-        self._cache: dict[int, bytes] = {}
+        self._cache: dict[int, bytes] | None = None  # made on the first older-frame delta (most sections get none)
 
     def bytes_for(self, last_frame: int | None) -> bytes:
         """Section bytes for a client that holds ``last_frame`` of this avatar (None: nothing)."""
@@ -74,11 +74,14 @@ class Section:
             return self.key
         if last_frame == self.frame - 1:
             return self.delta if self.delta is not None else self.key
-        got = self._cache.get(last_frame)
+        cache = self._cache
+        if cache is None:
+            cache = self._cache = {}
+        got = cache.get(last_frame)
         if got is None:
             d = self._encoder.delta_between(last_frame, self.frame)
             got = d if d is not None and len(d) < len(self.key) else self.key
-            self._cache[last_frame] = got
+            cache[last_frame] = got
         return got
 
 
@@ -200,6 +203,11 @@ class _Layout:
         b, vm = self.bits, self.vm
         return (p[0] << 3 * b) | ((p[1] + vm) << 2 * b) | ((p[2] + vm) << b) | (p[3] + vm)
 
+    def values_of(self, k: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """:meth:`value` of points given as (m,) indices k and (3, m) components v."""
+        b, vm = self.bits, self.vm
+        return (k << 3 * b) | ((v[0] + vm) << 2 * b) | ((v[1] + vm) << b) | (v[2] + vm)
+
     def values(self, pts: np.ndarray) -> np.ndarray:
         """:meth:`value` of (m, 4) points."""
         b, vm = self.bits, self.vm
@@ -218,28 +226,8 @@ def _expand(q: np.ndarray) -> np.ndarray:
     return x
 
 
-def _conj_mul(a: np.ndarray, b: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> np.ndarray:
-    """conj(a) * b of (n, 4, B) quaternions (w, x, y, z) into ``out``, term by term in the scalar
-    formula's order (for many avatars: no expanded copies; ``tmp`` is (n, B) scratch)."""
-    for o, terms in enumerate(_CONJ_MUL_TERMS):
-        acc = out[:, o]
-        for i, (sign, ia, ib) in enumerate(terms):
-            if i == 0:
-                np.multiply(a[:, ia], b[:, ib], out=acc)
-            else:
-                np.multiply(a[:, ia], b[:, ib], out=tmp)
-                (np.add if sign > 0 else np.subtract)(acc, tmp, out=acc)
-    return out
-
-
-_CONJ_MUL_TERMS = tuple(tuple((QMUL_SIGN[o, t], t, QMUL_INDEX[o, t]) for t in range(4)) for o in range(4))
-
 SCALAR_SNAPS = 8
 """Fewer joints than this to snap in a tree level are snapped one by one in plain floats."""
-
-WIDE_AVATARS = 320
-"""From this many avatars the walk multiplies quaternions component by component (less memory
-traffic); below it with expanded copies (fewer numpy calls)."""
 
 
 def _walk(lay: _Layout, lq: np.ndarray, quats: np.ndarray, vals: np.ndarray, cos_half: np.ndarray) -> None:
@@ -252,38 +240,28 @@ def _walk(lay: _Layout, lq: np.ndarray, quats: np.ndarray, vals: np.ndarray, cos
     """
     prev_q, prev_v = quats, vals
     step, vm, shift = lay.step, lay.vm, 3 * lay.bits
-    wide = lq.shape[2] >= WIDE_AVATARS
-    if wide:
-        tmp = np.empty((max(z - a for a, z, _, _ in lay.blocks), lq.shape[2]))
-    else:
-        lqx, qx = _expand(lq), _expand(prev_q)
     err = np.empty(lq.shape)
     for a, z, par, need_err in lay.blocks:
         if par is None:
             t = lq[a:z]
-        elif wide:  # T = conj(E_p) * L
-            t = _conj_mul(err[par], lq[a:z], np.empty((z - a, 4, lq.shape[2])), tmp[:z - a])
-        else:
-            t = np.add.reduce(err[par][:, :, None] * lqx[a:z], axis=1)
+        else:  # T = conj(E_p) * L, the second factor expanded one level at a time (a few numpy calls)
+            t = np.add.reduce(err[par][:, :, None] * _expand(lq[a:z]), axis=1)
         d = np.add.reduce(t * prev_q[a:z], axis=1)
         ji, bi = np.nonzero(np.abs(d, out=d) < cos_half)
         m = len(ji)
         if m:
             jw = ji + a
-            ts, pk = t[ji, :, bi], prev_v[jw, bi] >> shift
+            pk = prev_v[jw, bi] >> shift
             if m < SCALAR_SNAPS:
-                got = [snap(q, step, vm, k) for q, k in zip(ts.tolist(), pk.tolist(), strict=True)]
+                got = [snap(q, step, vm, k) for q, k in zip(t[ji, :, bi].tolist(), pk.tolist(), strict=True)]
                 vals[jw, bi] = [lay.value(p) for p, _ in got]
                 quats[jw, :, bi] = [q for _, q in got]
             else:
-                pts, qs = snap_rows(ts, pk, step, vm)
-                vals[jw, bi] = lay.values(pts)
-                quats[jw, :, bi] = qs
+                k, v, qs = snap_columns(t.transpose(1, 0, 2)[:, ji, bi], pk, step, vm)
+                vals[jw, bi] = lay.values_of(k, v)
+                quats[jw, :, bi] = qs.T
         if need_err:  # E = conj(T) * R
-            if wide:
-                _conj_mul(t, quats[a:z], err[a:z], tmp[:z - a])
-            else:
-                np.add.reduce(t[:, :, None] * (_expand(quats[a:z]) if m else qx[a:z]), axis=1, out=err[a:z])
+            np.add.reduce(t[:, :, None] * _expand(quats[a:z]), axis=1, out=err[a:z])
 
 
 def _quantize_one(lay: _Layout, lq: list, prev_v: list | None, prev_q: list | None,
@@ -558,21 +536,25 @@ class BatchEncoder:
         buf, start, length = deltas
         stop = (start + length).tolist()
         start = start.tolist()
-        delta_row = dict(zip(d.tolist(), zip(range(len(d)), droot.tolist(), strict=True), strict=True))
+        delta_row = dict(zip(d.tolist(), zip(start, stop, droot.tolist(), strict=True), strict=True))
         out = []
-        for i, (aid, fr, ts, su, fl, rt, st) in enumerate(zip(
-                ids, frames.tolist(), t_sensor.tolist(), solve_us.tolist(), flags.tolist(), root_i.tolist(), streams,
-                strict=True)):
-            ag = ages_b[N_SENSORS * i:N_SENSORS * (i + 1)]
-            key = pack([aid, fr, 0, ts, su, fl, ag, rt, kbuf[i * stride:i * stride + kn]])
+        append, get = out.append, delta_row.get
+        k0 = a0 = 0
+        for i, aid, fr, ts, su, fl, rt, st in zip(
+                range(len(ids)), ids, frames.tolist(), t_sensor.tolist(), solve_us.tolist(), flags.tolist(),
+                root_i.tolist(), streams, strict=True):
+            ag = ages_b[a0:a0 + N_SENSORS]
+            key = pack([aid, fr, 0, ts, su, fl, ag, rt, kbuf[k0:k0 + kn]])
+            k0 += stride
+            a0 += N_SENSORS
             delta = None
-            got = delta_row.get(i)
+            got = get(i)
             if got is not None:
-                r, dr = got
-                delta = pack([aid, fr, 1, ts, su, fl, ag, dr, buf[start[r]:stop[r]]])
+                b0, b1, dr = got
+                delta = pack([aid, fr, 1, ts, su, fl, ag, dr, buf[b0:b1]])
                 if len(delta) >= len(key):
                     delta = None
-            out.append(Section(aid, fr, key, delta, st))
+            append(Section(aid, fr, key, delta, st))
         return out
 
     def _local_quats(self, ids: list[int], local_quat) -> np.ndarray:
@@ -699,14 +681,14 @@ class BatchEncoder:
         """Quantize (B, J, 4) local rotations against the reconstruction and keep the result as
         the new one; the new point values, (J, B) in walk order."""
         lay = self._lay
-        lq_wire, lq = lq, lq[:, lay.order]
         if len(rows) < WALK_MIN_AVATARS:  # one avatar at a time, its reconstruction kept as lists
             out = np.empty((self.n_joints, len(rows)), dtype=np.int64)
+            lq_walk = lq[:, lay.order]
             for b, row in enumerate(rows):
                 prev = None
                 if has[b]:
                     prev = self._lists.get(row) or (self._vals[:, row].tolist(), self._quats[:, :, row].tolist())
-                v, q = _quantize_one(lay, lq[b].tolist(), *(prev or (None, None)), float(self._cos_half[row]))
+                v, q = _quantize_one(lay, lq_walk[b].tolist(), *(prev or (None, None)), float(self._cos_half[row]))
                 self._lists[row] = (v, q)
                 out[:, b] = v
             return out
@@ -714,7 +696,7 @@ class BatchEncoder:
         if not has.all():  # no reconstruction: nothing passes the keep test, and no index to keep
             quats[:, :, ~has] = 0.0
             vals[:, ~has] = -1
-        _walk(lay, lq_wire.transpose(1, 2, 0)[lay.order], quats, vals, self._cos_half[sel])
+        _walk(lay, lq.transpose(1, 2, 0)[lay.order], quats, vals, self._cos_half[sel])
         if not isinstance(sel, slice):
             self._quats[:, :, sel] = quats
             self._vals[:, sel] = vals

@@ -253,32 +253,54 @@ the terms added in t order: the scalar formula's own order of operations, so the
 def snap_rows(q: np.ndarray, prev_index: np.ndarray, step: float, vm: int) -> tuple[np.ndarray, np.ndarray]:
     """:func:`snap` of each row: (m, 4) quaternions (w, x, y, z) and (m,) previous indices (-1: none)
     -> ((m, 4) int64 lattice points (k, v0, v1, v2), (m, 4) their unit quaternions), bit for bit."""
-    m = len(q)
+    k, v, out = snap_columns(np.ascontiguousarray(np.asarray(q, dtype=float).T), np.asarray(prev_index), step, vm)
+    points = np.empty((len(k), 4), dtype=np.int64)
+    points[:, 0] = k
+    points[:, 1:] = v.T
+    return points, out.T
+
+
+def snap_columns(q: np.ndarray, prev_index: np.ndarray, step: float, vm: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`snap` of each column of (4, m) quaternions (w, x, y, z) with (m,) previous indices
+    (-1: none) -> (k (m,) int64 indices, v (3, m) int64 components, (4, m) unit quaternions), bit
+    for bit. Components by rows, so every step is one whole-row numpy call (no per-element gathers)."""
+    m = q.shape[1]
     ar = np.arange(m)
     a = np.abs(q)
-    k_max = a.argmax(axis=1)  # the first largest, as list.index(max(...))
+    k_max = np.zeros(m, dtype=np.int64)  # the first largest, as list.index(max(...))
+    best = a[0].copy()
+    for i in (1, 2, 3):
+        g = a[i] > best
+        np.copyto(k_max, i, where=g)
+        np.copyto(best, a[i], where=g)
     pk = np.maximum(prev_index, 0)
-    a_pk = a[ar, pk]
-    a[ar, pk] = -1.0
-    others_max = np.maximum(np.maximum(a[:, 0], a[:, 1]), np.maximum(a[:, 2], a[:, 3]))
-    keep = (prev_index >= 0) & (a_pk >= 0.5) & (others_max <= INV_SQRT2)
+    a_pk = a.ravel().take(pk * m + ar)
+    # keep the previous index when |q_pk| >= 1/2 and none of the other three is above 1/sqrt(2)
+    n_above = np.count_nonzero(a > INV_SQRT2, axis=0) - (a_pk > INV_SQRT2)
+    keep = (prev_index >= 0) & (a_pk >= 0.5) & (n_above == 0)
     k = np.where(keep, prev_index, k_max)
-    others = _OTHERS[k]
-    inv = np.where(q[ar, k] < 0, -1.0 / step, 1.0 / step)
-    v = np.rint(q[ar[:, None], others] * inv[:, None])  # round half to even, like round()
-    np.maximum(v, -vm, out=v)
-    np.minimum(v, vm, out=v)
-    c = v * step
+    kf = k * m + ar  # where q_k is in the flat (4, m) arrays
+    o = np.empty((3, m))  # the other three components in increasing order
+    np.copyto(o, q[1:])
+    np.copyto(o[0], q[0], where=k >= 1)
+    np.copyto(o[1], q[1], where=k >= 2)
+    np.copyto(o[2], q[2], where=k >= 3)
+    o *= np.where(q.ravel().take(kf) < 0, -1.0 / step, 1.0 / step)
+    np.rint(o, out=o)  # round half to even, like round()
+    np.maximum(o, -vm, out=o)
+    np.minimum(o, vm, out=o)
+    c = o * step
     c2 = c * c  # the sums below in component order, as the scalar code adds them
-    out = np.empty((m, 4))
-    out[ar[:, None], others] = c
-    out[ar, k] = np.sqrt(np.maximum(0.0, 1.0 - (c2[:, 0] + c2[:, 1] + c2[:, 2])))
+    out = np.empty((4, m))
+    out[:3] = c  # slot j: c[j] left of k, c[j - 1] right of it, the recomputed one at k
+    out[3] = c[2]
+    np.copyto(out[1], c[0], where=k < 1)
+    np.copyto(out[2], c[1], where=k < 2)
+    out.ravel()[kf] = np.sqrt(np.maximum(0.0, 1.0 - ((c2[0] + c2[1]) + c2[2])))
     o2 = out * out
-    out /= np.sqrt(o2[:, 0] + o2[:, 1] + o2[:, 2] + o2[:, 3])[:, None]
-    points = np.empty((m, 4), dtype=np.int64)
-    points[:, 0] = k
-    points[:, 1:] = v
-    return points, out
+    out /= np.sqrt(((o2[0] + o2[1]) + o2[2]) + o2[3])
+    return k, o.astype(np.int64), out
 
 
 def pack_rows(values: np.ndarray, widths: np.ndarray) -> tuple[bytes, np.ndarray, np.ndarray]:
