@@ -1,5 +1,6 @@
 """quat_from_matrix against Shepperd's method written out plainly (all four rows, one argmax),
-bit for bit: rows where w is the largest component and rows where another one is, ties, and
+to the last bit or two (the sums of squares may add in another order where numpy's einsum
+does on another machine): rows where w is the largest component and rows where another one is, ties, and
 matrices that are not rotations."""
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ def test_every_largest_component_and_ties_match_the_plain_method():
     for x in (m, m[3, 7], edge, rng.normal(size=(500, 3, 3)), m.transpose(1, 0, 2, 3)):
         got, want = quat_from_matrix(x), _plain(x)
         assert got.shape == want.shape and got.flags.c_contiguous
-        assert np.array_equal(got, want)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)
     k = np.argmax(np.abs(quat_from_matrix(m)), axis=-1)
     assert set(np.unique(k).tolist()) == {0, 1, 2, 3}
 
@@ -44,4 +45,4 @@ def test_nan_rows_stay_as_the_plain_method_gives_them():
                   np.eye(3)])
     with np.errstate(invalid="ignore"):
         got, want = quat_from_matrix(m), _plain(m)
-    assert np.array_equal(got, want, equal_nan=True)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-15, equal_nan=True)
