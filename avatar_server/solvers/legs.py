@@ -29,6 +29,7 @@ import numpy as np
 
 from ..skeleton import Skeleton
 from ..transforms import axis_rotation, normalize, yaw_of
+from .batch import SkeletonBatch
 from .chains import aim, bone_end, hinge, hinge_angle_for_reach
 from .pose import Posture
 
@@ -50,9 +51,14 @@ class KneelParams:
 
 @dataclass(frozen=True)
 class LegGeometry:
-    """Rest geometry of both legs of a skeleton (index 0 = left, 1 = right)."""
+    """Rest geometry of both legs of a skeleton (index 0 = left, 1 = right).
 
-    skeleton: Skeleton
+    Built on a :class:`~avatar_server.solvers.batch.SkeletonBatch` of B skeletons, every
+    per-leg array gains a leading avatar axis ((2, 3) -> (B, 2, 3)) and the scalar heights
+    become (B,) arrays; the paper solver's functions take a single skeleton's geometry.
+    """
+
+    skeleton: Skeleton | SkeletonBatch
 
     @cached_property
     def joints(self) -> np.ndarray:
@@ -61,15 +67,21 @@ class LegGeometry:
         return np.stack([self.skeleton.indices(*(f"{s}_{n}" for n in names)) for s in "lr"])
 
     @cached_property
+    def batched(self) -> bool:
+        """Whether this is the geometry of a skeleton batch (arrays with a leading avatar axis)."""
+        return self.skeleton.offsets_m.ndim == 3
+
+    @cached_property
     def sacroiliac(self) -> int:
         return self.skeleton.index("sacroiliac")
 
     def _off(self, k: int) -> np.ndarray:
-        return self.skeleton.offsets_m[self.joints[:, k]]  # (2, 3)
+        return self.skeleton.offsets_m[..., self.joints[:, k], :]  # ([B,] 2, 3)
 
     @cached_property
     def hip_in_root(self) -> np.ndarray:
-        return self.skeleton.offsets_m[self.sacroiliac] + self._off(0)
+        """([B,] 2, 3) hip joint centres in the pelvis (root) frame."""
+        return self.skeleton.offsets_m[..., self.sacroiliac, None, :] + self._off(0)
 
     @cached_property
     def thigh(self) -> np.ndarray:
@@ -87,29 +99,46 @@ class LegGeometry:
     def rest(self) -> np.ndarray:
         return self.skeleton.rest_positions_m
 
+    def rest_of(self, k: int) -> np.ndarray:
+        """([B,] 2, 3) rest positions of leg joint k (index into :attr:`joints`' columns) of both legs."""
+        return self.rest[..., self.joints[:, k], :]
+
     @cached_property
     def hip_to_ankle_rest(self) -> np.ndarray:
-        """(2, 3) horizontal stance offset from each hip to its ankle at rest."""
-        v = self.rest[self.joints[:, 2]] - self.rest[self.joints[:, 0]]
-        v[:, 1] = 0.0
+        """([B,] 2, 3) horizontal stance offset from each hip to its ankle at rest."""
+        v = self.rest_of(2) - self.rest_of(0)
+        v[..., 1] = 0.0
         return v
 
     @cached_property
-    def ankle_height(self) -> float:
-        return float(self.rest[self.joints[0, 2], 1])
+    def ankle_height(self) -> float | np.ndarray:
+        """Rest height of the left ankle (m); (B,) for a batch."""
+        return _scalar(self.rest[..., self.joints[0, 2], 1])
 
     @cached_property
-    def standing_hip_height(self) -> float:
-        return float(self.rest[self.joints[:, 0], 1].mean())
+    def standing_hip_height(self) -> float | np.ndarray:
+        """Mean rest height of the hips (m); (B,) for a batch."""
+        return _scalar(self.rest_of(0)[..., 1].mean(axis=-1))
 
     @cached_property
     def knee_to_ball_rest(self) -> np.ndarray:
-        """(2, 3) rest vector from the ball of the foot up to the knee."""
-        return self.rest[self.joints[:, 1]] - self.rest[self.joints[:, 4]]
+        """([B,] 2, 3) rest vector from the ball of the foot up to the knee."""
+        return self.rest_of(1) - self.rest_of(4)
 
     @cached_property
     def hip_to_knee_rest(self) -> np.ndarray:
-        return self.rest[self.joints[:, 1]] - self.rest[self.joints[:, 0]]
+        return self.rest_of(1) - self.rest_of(0)
+
+    def each(self) -> list[LegGeometry]:
+        """The geometry of each skeleton of a batch (of a single skeleton: [self])."""
+        if not self.batched:
+            return [self]
+        return [LegGeometry(s) for s in self.skeleton.skeletons]
+
+
+def _scalar(x: np.ndarray) -> float | np.ndarray:
+    """A 0-d result as a Python float (a single skeleton), an array as is (a batch)."""
+    return float(x) if np.ndim(x) == 0 else x
 
 
 @dataclass

@@ -216,9 +216,11 @@ def _smooth(s: float) -> float:
 
 
 class _Rules:
-    """The per-avatar state machine: pure Python scalars, one tick at a time."""
+    """The per-avatar state machine of one skeleton: pure Python scalars, one tick at a time."""
 
     def __init__(self, geom: LegGeometry, p: NaturalLegParams) -> None:
+        if geom.batched:
+            raise ValueError("_Rules holds one skeleton's constants: build one per skeleton of a batch")
         self.p = p
         dims = LegDims(geom)
         self.dims = dims
@@ -587,13 +589,26 @@ class _Rules:
 
 @dataclass
 class NaturalLegs:
-    """Per-avatar leg state and solver (B avatars)."""
+    """Per-avatar leg state and solver (B avatars).
+
+    On the geometry of one skeleton every avatar has that skeleton; on the geometry of a
+    :class:`~avatar_server.solvers.batch.SkeletonBatch` avatar i has skeleton i (B = the
+    batch's length), each with its own state machine constants, the geometry vectorized
+    over the batch."""
 
     geom: LegGeometry
     params: NaturalLegParams = field(default_factory=NaturalLegParams)
 
     def __post_init__(self) -> None:
-        self._rules = _Rules(self.geom, self.params)
+        if self.geom.batched:
+            # one skeleton's rules per avatar; the IK's constants are (B, 2, ...) rows
+            self._rules_each: list[_Rules] | None = [_Rules(g, self.params) for g in self.geom.each()]
+            self._rules = self._rules_each[0]
+            self._dims = LegDims(self.geom)
+        else:
+            self._rules_each = None
+            self._rules = _Rules(self.geom, self.params)
+            self._dims = self._rules.dims
         self._state: list[_Avatar] = []
 
     def reset(self, n: int) -> None:
@@ -609,15 +624,21 @@ class NaturalLegs:
 
     def _run(self, states: list[_Avatar], lists, floor_y: float, t_s: np.ndarray, kneel_style: np.ndarray):
         """The state machine over the rows of ``lists`` (avatar i with states[i], or all rows
-        with the one state): (targets (N, 14), posture (N,), kneel style (N,))."""
-        tick = self._rules.tick
+        with the one state; a skeleton batch's avatar i with skeleton i's rules):
+        (targets (N, 14), posture (N,), kneel style (N,))."""
         hips, yaw, upc, rx, rz = lists
         t_l = np.asarray(t_s, dtype=float).tolist()
         ctx = np.asarray(kneel_style).tolist()
         if len(states) == 1:
             states = states * len(t_l)
-        res = [tick(st, t, x, z, h, y, u, floor_y, int(c))
-               for st, t, x, z, h, y, u, c in zip(states, t_l, rx, rz, hips, yaw, upc, ctx, strict=True)]
+        if self._rules_each is None:
+            tick = self._rules.tick
+            res = [tick(st, t, x, z, h, y, u, floor_y, int(c))
+                   for st, t, x, z, h, y, u, c in zip(states, t_l, rx, rz, hips, yaw, upc, ctx, strict=True)]
+        else:
+            res = [r.tick(st, t, x, z, h, y, u, floor_y, int(c))
+                   for r, st, t, x, z, h, y, u, c in zip(self._rules_each, states, t_l, rx, rz, hips, yaw, upc,
+                                                          ctx, strict=True)]
         rows, posture, style = zip(*res, strict=True)
         return np.array(rows, dtype=float), np.array(posture, dtype=np.int64), np.array(style, dtype=np.int64)
 
@@ -630,13 +651,16 @@ class NaturalLegs:
               kneel_style: np.ndarray) -> tuple[LegSolution, np.ndarray, np.ndarray]:
         """One tick for B avatars. root_rot (B, 3, 3), root_pos (B, 3): the pelvis segment
         from its sensor; t_s (B,) sample times (s); kneel_style (B,) the KneelStyle the
-        context asks for (-1: none given). Returns (solution, posture (B,), kneel style (B,))."""
+        context asks for (-1: none given). Returns (solution, posture (B,), kneel style (B,)).
+        On a skeleton batch's geometry B must be the batch's length."""
         b = len(root_pos)
+        if self._rules_each is not None and b != len(self._rules_each):
+            raise ValueError(f"{b} avatars for legs of a batch of {len(self._rules_each)} skeletons")
         if len(self._state) != b:
             self.reset(b)
         hips, yaw, lists = self._inputs(root_rot, root_pos)
         rows, posture, style = self._run(self._state, lists, floor_y, t_s, kneel_style)
-        sol = solve_targets(self._rules.dims, root_rot, root_pos, floor_y, self._targets(rows), self.params,
+        sol = solve_targets(self._dims, root_rot, root_pos, floor_y, self._targets(rows), self.params,
                             hip=hips, yaw=yaw)
         return sol, posture, style
 
@@ -644,7 +668,9 @@ class NaturalLegs:
                        kneel_style: np.ndarray) -> tuple[LegSolution, np.ndarray, np.ndarray]:
         """F consecutive frames of one avatar from a fresh state: the same result as F calls
         of :meth:`solve`. The state machine runs frame by frame on Python scalars; the
-        geometry runs once over all frames."""
+        geometry runs once over all frames. One skeleton only (not a batch's geometry)."""
+        if self._rules_each is not None:
+            raise ValueError("solve_sequence solves one avatar: build NaturalLegs on one skeleton's LegGeometry")
         self.reset(1)
         hips, yaw, lists = self._inputs(root_rot, root_pos)
         rows, posture, style = self._run(self._state, lists, floor_y, t_s, kneel_style)

@@ -31,7 +31,8 @@ _C1, _C2 = np.array([1, 2, 0]), np.array([2, 0, 1])
 @dataclass(frozen=True)
 class LegDims:
     """Scalar leg dimensions derived from a :class:`LegGeometry` (metres, per leg), and
-    the constants of the vectorized solve."""
+    the constants of the vectorized solve. On the geometry of a skeleton batch each
+    per-leg (2, ...) array is (B, 2, ...) and each scalar (B,): one row per avatar."""
 
     geom: LegGeometry
 
@@ -45,23 +46,26 @@ class LegDims:
 
     @cached_property
     def hip_to_ball_rest(self) -> np.ndarray:
-        """(2, 3) rest offset hip -> ball of the foot (root frame = heading frame at rest)."""
+        """([B,] 2, 3) rest offset hip -> ball of the foot (root frame = heading frame at rest)."""
         g = self.geom
-        return g.rest[g.joints[:, 4]] - g.rest[g.joints[:, 0]]
+        return g.rest_of(4) - g.rest_of(0)
 
     @cached_property
-    def ball_height(self) -> float:
-        """Rest height of the ball (metatarsophalangeal joint) above the sole."""
+    def ball_height(self) -> float | np.ndarray:
+        """Rest height of the ball (metatarsophalangeal joint) above the sole; (B,) for a batch."""
         g = self.geom
-        return float(g.rest[g.joints[0, 4], 1] - min(g.rest[g.joints[0, 4], 1], g.rest[g.joints[0, 5], 1]))
+        ball, toe = g.rest[..., g.joints[0, 4], 1], g.rest[..., g.joints[0, 5], 1]
+        if not g.batched:
+            return float(ball - min(ball, toe))
+        return ball - np.minimum(ball, toe)
 
     @cached_property
     def reach(self) -> np.ndarray:
-        """(2,) just under the rest skeleton's hip-ankle distance (its knees are a little bent),
+        """([B,] 2) just under the rest skeleton's hip-ankle distance (its knees are a little bent),
         m: the reference of the stepping rules' overstretch. The IK legs reach further, up to
         :meth:`span` of their least bend."""
         g = self.geom
-        return 0.995 * np.linalg.norm(g.rest[g.joints[:, 2]] - g.rest[g.joints[:, 0]], axis=-1)
+        return 0.995 * np.linalg.norm(g.rest_of(2) - g.rest_of(0), axis=-1)
 
     def span(self, bend: np.ndarray) -> np.ndarray:
         """(..., 2) hip-ankle distance of each leg with its knee bent by ``bend`` rad (0:
@@ -71,10 +75,10 @@ class LegDims:
 
     @cached_property
     def shank_lean_rest(self) -> np.ndarray:
-        """(2,) forward lean (rad) of the rest shank (ankle -> knee) from the vertical."""
+        """([B,] 2) forward lean (rad) of the rest shank (ankle -> knee) from the vertical."""
         g = self.geom
-        v = g.rest[g.joints[:, 1]] - g.rest[g.joints[:, 2]]
-        return np.arctan2(v[:, 2], v[:, 1])
+        v = g.rest_of(1) - g.rest_of(2)
+        return np.arctan2(v[..., 2], v[..., 1])
 
     @cached_property
     def _c(self) -> _Consts:
@@ -83,8 +87,10 @@ class LegDims:
 
 class _Consts:
     """Per-leg constants of :func:`solve_targets`, shaped to broadcast against (N, 2)
-    scalars, (3, N, 2) vectors and (3, 3, N, 2) rotations. Each is computed by the same
-    operations as the per-pose expression it replaces, so the results do not change."""
+    scalars, (3, N, 2) vectors and (3, 3, N, 2) rotations: (2,), (3, 1, 2), (3, 3, 1, 2)
+    for one skeleton; (B, 2), (3, B, 2), (3, 3, B, 2) for a batch (N = B, one row per
+    avatar). Each is computed by the same operations as the per-pose expression it
+    replaces, so the results do not change."""
 
     def __init__(self, dims: LegDims) -> None:
         g = dims.geom
@@ -95,29 +101,32 @@ class _Consts:
         self.span_sq, self.span_cos = u**2 + lo**2, 2.0 * u * lo
         self.d_min, self.d_max = np.abs(u - lo) + 1e-6, u + lo - 1e-6
         self.lean_rest = dims.shank_lean_rest
-        self.ball_height = dims.ball_height
-        # vectors (3, 1, 2) and, for matrix-vector products, (1, 3, 1, 2)
+        bh = dims.ball_height
+        self.ball_height = bh if not g.batched else bh[:, None]  # a float, or (B, 1)
+        # vectors (3, 1, 2) (a batch: (3, B, 2))
         self.thigh, self.shank, self.a2b = _soa(g.thigh), _soa(g.shank), _soa(g.ankle_to_ball)
-        self.thigh_dir = _soa(g.thigh / u[:, None])
+        self.thigh_dir = _soa(g.thigh / u[..., None])
         ax = g.ankle_to_ball
-        self.a0, self.a1, self.a2 = ax[:, 0], ax[:, 1], ax[:, 2]
-        zero = np.zeros(2)
-        self.foot_basis = -np.array([[self.a0, zero, zero], [zero, self.a1, self.a2],
-                                     [zero, -self.a2, self.a1]])[:, :, None, :]
+        self.a0, self.a1, self.a2 = ax[..., 0], ax[..., 1], ax[..., 2]
+        zero = np.zeros_like(self.a0)
+        basis = -np.array([[self.a0, zero, zero], [zero, self.a1, self.a2], [zero, -self.a2, self.a1]])
+        self.foot_basis = basis if g.batched else basis[:, :, None, :]
         # the knee hinge (chains.hinge_angle_for_reach), per leg
         t, s = g.thigh, g.shank
-        a_coef = t[:, 1] * s[:, 1] + t[:, 2] * s[:, 2]
-        b_coef = KNEE_SIGN * (t[:, 2] * s[:, 1] - t[:, 1] * s[:, 2])
+        a_coef = t[..., 1] * s[..., 1] + t[..., 2] * s[..., 2]
+        b_coef = KNEE_SIGN * (t[..., 2] * s[..., 1] - t[..., 1] * s[..., 2])
         self.hinge_tt, self.hinge_ss = np.sum(t * t, axis=-1), np.sum(s * s, axis=-1)
-        self.hinge_xx = t[:, 0] * s[:, 0]
+        self.hinge_xx = t[..., 0] * s[..., 0]
         self.hinge_r, self.hinge_phi0 = np.hypot(a_coef, b_coef), np.arctan2(b_coef, a_coef)
         # the rest end of the flexed leg, root frame: thigh + Rx(flex) shank
-        self.end_x = t[:, 0] + s[:, 0]
-        self.s1, self.s2, self.t1, self.t2 = s[:, 1], s[:, 2], t[:, 1], t[:, 2]
+        self.end_x = t[..., 0] + s[..., 0]
+        self.s1, self.s2, self.t1, self.t2 = s[..., 1], s[..., 2], t[..., 1], t[..., 2]
 
 
 def _soa(v: np.ndarray) -> np.ndarray:
-    """(2, 3) per-leg vectors -> (3, 1, 2)."""
+    """(2, 3) per-leg vectors -> (3, 1, 2); a batch's (B, 2, 3) -> (3, B, 2)."""
+    if v.ndim == 3:
+        return np.ascontiguousarray(v.transpose(2, 0, 1))
     return np.ascontiguousarray(v.T)[:, None, :]
 
 
@@ -276,7 +285,10 @@ def body_frame(root_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
 
 def hips_world(geom: LegGeometry, root_rot: np.ndarray, root_pos: np.ndarray) -> np.ndarray:
-    """(N, 2, 3) hip joint centres from the pelvis segment frame."""
+    """(N, 2, 3) hip joint centres from the pelvis segment frame (a batch's geometry: N = B,
+    avatar n with its own skeleton)."""
+    if geom.batched:
+        return root_pos[:, None] + np.einsum("nij,nkj->nki", root_rot, geom.hip_in_root)
     return root_pos[:, None] + np.einsum("nij,kj->nki", root_rot, geom.hip_in_root)
 
 
