@@ -81,9 +81,10 @@ def _assert_same(a, b, what):
 
 def test_batch_of_bodies_equals_each_alone(walk_kneel):
     skels = _bodies(walk_kneel[3])
+    skels.append(skels[0])  # two avatars of one body (sharing its rules) on different paths
     floor = walk_kneel[4]
     b, ticks = len(skels), 600
-    rot, pos, t, = _paths(walk_kneel, skels, ticks)
+    rot, pos, t = _paths(walk_kneel, skels, ticks)
     ctx = _context(ticks, b)
     batch = NaturalLegs(LegGeometry(SkeletonBatch(skels)))
     alone = [NaturalLegs(LegGeometry(s)) for s in skels]

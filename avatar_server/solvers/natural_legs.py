@@ -601,8 +601,15 @@ class NaturalLegs:
 
     def __post_init__(self) -> None:
         if self.geom.batched:
-            # one skeleton's rules per avatar; the IK's constants are (B, 2, ...) rows
-            self._rules_each: list[_Rules] | None = [_Rules(g, self.params) for g in self.geom.each()]
+            # one skeleton's rules per avatar, shared by avatars of equal skeletons (fewer objects
+            # to read each tick); the IK's constants are (B, 2, ...) rows
+            made: dict[bytes, _Rules] = {}
+            self._rules_each: list[_Rules] | None = []
+            for g in self.geom.each():
+                key = g.skeleton.offsets_m.tobytes() + g.skeleton.rest_positions_m.tobytes()
+                if key not in made:
+                    made[key] = _Rules(g, self.params)
+                self._rules_each.append(made[key])
             self._rules = self._rules_each[0]
             self._dims = LegDims(self.geom)
         else:
