@@ -54,13 +54,12 @@ the vt1 frame: ``height`` (+up), ``forward`` (+Z) and ``lateral`` (+outwards).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 
-from ..transforms import axis_rotation, cross, frame_from_axes, norm, normalize
-from .arms import ELBOW_SIGN, ArmGeometry, shoulder_position
-from .chains import bone_end, hinge, hinge_angle_for_reach
+from ..transforms import EPS, cross, normalize
+from .arms import ArmGeometry
 
 MIRROR = np.array([-1.0, 1.0, 1.0])
 AVOID_GAIN = 2.0  # elbow-direction push per unit of penetration (one step)
@@ -114,76 +113,117 @@ def rest_shoulder_in_vt1(geom: ArmGeometry) -> np.ndarray:
     return geom.rest_shoulder
 
 
+# The solver runs on a live tick's few arms, where every numpy call costs more than its
+# arithmetic: the helpers below take their constants precomputed (on the ArmRows, or per
+# parameter set) and build small matrices by one gather from a vector of their entries.
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(..., 1) dot products over the last axis."""
+    return (a * b).sum(axis=-1, keepdims=True)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    """Unit vectors over the last axis; zero vectors stay zero."""
+    return v / np.maximum(np.sqrt(_dot(v, v)), EPS)
+
+
+def _clip(x: np.ndarray, lo, hi) -> np.ndarray:
+    return np.minimum(np.maximum(x, lo), hi)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) matrices [v]x with [v]x @ y = v x y, for v (..., 3)."""
+    return (v[..., _SKEW_IDX] * _SKEW_SIGN).reshape(v.shape + (3,))
+
+
+_SKEW_IDX = np.array([0, 2, 1, 2, 0, 0, 1, 0, 0])
+_SKEW_SIGN = np.array([0.0, -1.0, 1.0, 1.0, 0.0, -1.0, -1.0, 1.0, 0.0])
+# the hinge Rx(-flex) = _RX_ONE + cos(flex) _RX_COS + sin(flex) _RX_SIN (elbow sign -1)
+_RX_ONE = np.diag([1.0, 0.0, 0.0])
+_RX_COS = np.diag([0.0, 1.0, 1.0])
+_RX_SIN = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+# The clavicle Ry(-o prot) Rz(o elev) gathered from [cos(elev, prot, phi), sin(elev, prot,
+# phi), cos(prot) cos(elev), cos(prot) sin(elev), sin(prot) cos(elev), sin(prot) sin(elev)]
+# times a sign (o = +1 left, -1 right; 0 for the zero entry).
+_CLAV_IDX = np.array([6, 7, 4, 3, 0, 0, 8, 9, 1])
+_CLAV_SIGN = np.array([1.0, -1.0, -1.0, 1.0, 1.0, 0.0, 1.0, -1.0, 1.0])
+_CLAV_SIDE = np.array([0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0])  # the entries that flip with o
+# The bent arm's frame, transposed (rows x, y, z: frame_from_axes(+X, w0)), gathered from
+# [y (3), s, yx y / s (3), y / s (3)] with y = w0 / |w0| and s = sqrt(yy^2 + yz^2).
+_BENT_IDX = np.array([3, 5, 6, 0, 1, 2, 0, 9, 8])
+_BENT_SIGN = np.array([1.0, -1.0, -1.0, 1.0, 1.0, 1.0, 0.0, -1.0, 1.0])
+
+
+def _clavicle_sign(outward: np.ndarray) -> np.ndarray:
+    """(..., 9) gather signs of the clavicle matrix for sides ``outward`` (...,)."""
+    o = np.asarray(outward, dtype=float)[..., None]
+    return _CLAV_SIGN * np.where(_CLAV_SIDE > 0, o, 1.0)
+
+
+def _clavicle_from_trig(c: np.ndarray, s: np.ndarray, sign: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) sternoclavicular rotations from c = cos and s = sin (..., 3) of
+    (elevation, protraction, any) and the side's gather signs (:func:`_clavicle_sign`)."""
+    cs = np.concatenate([c, s], axis=-1)
+    prod = cs[..., 1::3, None] * cs[..., None, 0::3]  # (cos, sin) of prot x (cos, sin) of elev
+    vals = np.concatenate([cs, prod.reshape(prod.shape[:-2] + (4,))], axis=-1)
+    return (vals[..., _CLAV_IDX] * sign).reshape(c.shape[:-1] + (3, 3))
+
+
 @dataclass(frozen=True)
-class ArmRows:
-    """Both arms of B avatars as 2B rows (left arms, then right arms) with each row's own
-    rest geometry, so one call solves every arm: the right arms run in left space like
-    the left ones. Built by :func:`arm_rows`; fields (2B, 3) unless noted."""
+class _Rules:
+    """One parameter set's constants: the hand features q (..., 3) map to
+    x = q @ features + offset + min(lateral, 0) * across = (height, reach, swivel in
+    degrees), then to (elevation, protraction, swivel) in radians."""
 
-    upper: np.ndarray
-    lower: np.ndarray
-    outward: np.ndarray  # (2B,) +1 left, -1 right
-    mirror: np.ndarray
-    clavicle_offsets: tuple[np.ndarray, np.ndarray, np.ndarray]
-    rest_shoulder: np.ndarray
-    length: np.ndarray  # (2B,) upper arm + forearm, m
-    torso: Torso  # points (2B, K, 3), semi-axes (2B,)
-    joints: np.ndarray  # (2, 5): each side's sternoclavicular .. radiocarpal
-
-    def side(self, k: int) -> ArmRows:
-        """The rows of one side (0 left, 1 right) alone."""
-        b = len(self.outward) // 2
-        sel = slice(k * b, (k + 1) * b)
-        t = self.torso
-        return ArmRows(self.upper[sel], self.lower[sel], self.outward[sel], self.mirror[sel],
-                       tuple(o[sel] for o in self.clavicle_offsets), self.rest_shoulder[sel], self.length[sel],
-                       Torso(t.points[sel], t.half_width[sel], t.half_depth[sel]), self.joints[k:k + 1])
+    features: np.ndarray
+    offset: np.ndarray
+    across: np.ndarray
+    lo: np.ndarray
+    span: np.ndarray
+    clip_lo: np.ndarray
+    clip_hi: np.ndarray
+    max_rad: np.ndarray  # (2,) elevation and protraction at full smoothstep
+    swivel_frame: np.ndarray  # (3, 8): n @ it gives the swivel reference's terms (:func:`_swivel_u`)
 
 
-def arm_rows(skeleton, params: NaturalArmParams, b: int) -> ArmRows:
-    """The rows for B avatars of one :class:`~avatar_server.skeleton.Skeleton` or of a
-    :class:`~avatar_server.solvers.batch.SkeletonBatch` of B skeletons."""
-    off = skeleton.offsets_m
-    joints = np.array([ArmGeometry(skeleton, side).joints for side in "lr"])
+@lru_cache(maxsize=16)
+def _rules(p: NaturalArmParams) -> _Rules:
+    features = np.array([[0.0, 0.0, p.swivel_lateral_deg], [1.0, 0.0, p.swivel_height_deg],
+                         [0.0, 1.0, p.swivel_forward_deg]])
+    return _Rules(features, np.array([0.0, 0.0, p.swivel_deg]), np.array([0.0, -p.across_weight, 0.0]),
+                  np.array([p.elevation_from, p.protraction_from, 0.0]),
+                  np.array([p.elevation_to - p.elevation_from, p.protraction_to - p.protraction_from, 1.0]),
+                  np.array([0.0, 0.0, p.swivel_min_deg]), np.array([1.0, 1.0, p.swivel_max_deg]),
+                  np.radians([p.elevation_max_deg, p.protraction_max_deg]), _swivel_frame(tuple(p.singular_dir)))
 
-    def rows(a: np.ndarray) -> np.ndarray:  # (2, ..., k) per side -> (2B, k)
-        a = np.broadcast_to(a[:, None] if a.ndim == 2 else a, (2, b) + a.shape[-1:])
-        return a.reshape((2 * b,) + a.shape[2:])
 
-    sc, ac, sh, el, wr = (off[..., joints[:, i], :] for i in range(5))  # (2, 3) or (B, 2, 3)
-    if off.ndim == 3:
-        sc, ac, sh, el, wr = (np.swapaxes(x, 0, 1) for x in (sc, ac, sh, el, wr))
-    outward = np.repeat([1.0, -1.0], b)
-    upper, lower = rows(el), rows(wr)
-    clav = (rows(sc), rows(ac), rows(sh))
-    torsos = [torso_shape(ArmGeometry(skeleton, side), params) for side in "lr"]
-    pts = np.stack([t.points for t in torsos])  # (2, K, 3) or (2, B, K, 3)
-    pts = np.broadcast_to(pts[:, None] if pts.ndim == 3 else pts, (2, b) + pts.shape[-2:]).reshape(2 * b, -1, 3)
-    half = [np.broadcast_to([t.half_width, t.half_depth], (b, 2)) if np.ndim(t.half_width) == 0
-            else np.stack([t.half_width, t.half_depth], axis=-1) for t in torsos]
-    half = np.concatenate(half)
-    return ArmRows(upper, lower, outward, np.stack([outward, np.ones(2 * b), np.ones(2 * b)], axis=-1), clav,
-                   clav[0] + clav[1] + clav[2],
-                   np.linalg.norm(upper, axis=-1) + np.linalg.norm(lower, axis=-1),
-                   Torso(pts, half[:, 0], half[:, 1]), joints)
+def _angles(q: np.ndarray, k: _Rules) -> np.ndarray:
+    """(..., 3) clavicle elevation, clavicle protraction and elbow swivel (rad) from the
+    hand features q (..., 3) (module docstring, rules 1 and 3)."""
+    x = q @ k.features + k.offset + np.minimum(q[..., :1], 0.0) * k.across
+    t = _clip((x - k.lo) / k.span, k.clip_lo, k.clip_hi)
+    s = t[..., :2]
+    return np.concatenate([k.max_rad * (s * s * (3.0 - 2.0 * s)), np.radians(t[..., 2:])], axis=-1)
+
+
+def _in_vt1(vt1_rot: np.ndarray, vt1_pos: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Points x (B, S, 3) in the vt1 frame (B, 3, 3), (B, 3)."""
+    return (x - vt1_pos[:, None]) @ vt1_rot
 
 
 def hand_features(geom, vt1_rot: np.ndarray, vt1_pos: np.ndarray, wrist_target: np.ndarray) -> np.ndarray:
     """(B, 3) hand position from the rest shoulder, vt1 frame, left space, in arm lengths:
-    columns lateral (+out), height (+up), forward (+Z). geom: an :class:`ArmGeometry` or
-    :class:`ArmRows`."""
-    rel = np.einsum("bji,bj->bi", vt1_rot, wrist_target - vt1_pos) - geom.rest_shoulder
+    columns lateral (+out), height (+up), forward (+Z). geom: an :class:`ArmGeometry`."""
+    rel = _in_vt1(vt1_rot, vt1_pos, wrist_target[:, None])[:, 0] - geom.rest_shoulder
     return rel * geom.mirror / np.asarray(geom.length)[..., None]
 
 
 def clavicle_rotation(geom: ArmGeometry, q: np.ndarray, p: NaturalArmParams) -> np.ndarray:
     """(B, 3, 3) sternoclavicular local rotation from hand features q (B, 3)."""
-    lat, height, fwd = q[:, 0], q[:, 1], q[:, 2]
-    elev = np.radians(p.elevation_max_deg) * smoothstep(height, p.elevation_from, p.elevation_to)
-    reach = fwd + p.across_weight * np.maximum(-lat, 0.0)
-    prot = np.radians(p.protraction_max_deg) * smoothstep(reach, p.protraction_from, p.protraction_to)
     # left arm: +Z rotation lifts the +X clavicle; -Y rotation swings it forward
-    return axis_rotation("y", -geom.outward * prot) @ axis_rotation("z", geom.outward * elev)
+    ang = _angles(q, _rules(p))
+    return _clavicle_from_trig(np.cos(ang), np.sin(ang), _clavicle_sign(geom.outward))
 
 
 @lru_cache(maxsize=16)
@@ -202,33 +242,49 @@ def transport(p: np.ndarray, n: np.ndarray, v: np.ndarray) -> np.ndarray:
     return v * c[:, None] + cross(k, v) + k * ((k @ v) / np.maximum(1.0 + c, 1e-9))[:, None]
 
 
+def _swivel_frame(singular_dir: tuple[float, float, float]) -> np.ndarray:
+    """(3, 8) matrix T with n @ T = [lin (3), p x n (3), n.p, n.(v x p)] for the pole p and
+    its reference v: :func:`transport` (p, n, v) = lin + (p x n) n.(v x p) / (1 + n.p), as
+    (p x n) x v = n (p.v) - p (n.v) and (p x n).v = n.(v x p)."""
+    p, v = _pole_frame(singular_dir)
+    lin = np.outer(p, v) - np.outer(v, p) + (p @ v) * np.eye(3)
+    return np.concatenate([lin, -_skew(p), p[:, None], np.cross(v, p)[:, None]], axis=1)
+
+
+def _swivel_u(n: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """(..., 3) unit swivel reference u perpendicular to unit n (..., 3) (:func:`reference_frame`)."""
+    g = n @ frame
+    u = g[..., :3] + g[..., 3:6] * (g[..., 7:] / np.maximum(1.0 + g[..., 6:7], 1e-9))
+    return _unit(u - _dot(u, n) * n)
+
+
 def reference_frame(n: np.ndarray, p: NaturalArmParams) -> tuple[np.ndarray, np.ndarray]:
     """Swivel reference (u, v) (B, 3) perpendicular to n (B, 3, unit, left space, vt1 frame).
 
     u is the transport, from the pole (-singular_dir) to n, of the direction that is
     "down" for an arm reaching straight forward; v = n x u. Smooth except at
     n = singular_dir."""
-    pole, u_pole = _pole_frame(tuple(p.singular_dir))
-    u = normalize(transport(pole, n, u_pole))
-    u = normalize(u - np.sum(u * n, axis=-1, keepdims=True) * n)
+    u = _swivel_u(n, _rules(p).swivel_frame)
     return u, cross(n, u)
 
 
 def swivel_angle(q: np.ndarray, p: NaturalArmParams) -> np.ndarray:
-    lat, height, fwd = q[:, 0], q[:, 1], q[:, 2]
-    phi = p.swivel_deg + p.swivel_height_deg * height + p.swivel_forward_deg * fwd + p.swivel_lateral_deg * lat
-    return np.radians(np.clip(phi, p.swivel_min_deg, p.swivel_max_deg))
+    return _angles(q, _rules(p))[..., 2]
+
+
+def _elbow(n: np.ndarray, n_cross: np.ndarray, u: np.ndarray, cos_phi: np.ndarray, sin_phi: np.ndarray,
+           roll: np.ndarray) -> np.ndarray:
+    """Unit elbow direction cos(phi) u + sin(phi) n x u + roll x n made perpendicular to n;
+    n_cross = [n]x (:func:`_skew`), cos_phi and sin_phi (..., 1), roll = roll_weight x back of hand."""
+    e = cos_phi * u + (n_cross @ (sin_phi * u - roll)[..., None])[..., 0]
+    return _unit(e - _dot(e, n) * n)
 
 
 def elbow_direction(n: np.ndarray, q: np.ndarray, back_of_hand: np.ndarray, p: NaturalArmParams) -> np.ndarray:
     """(B, 3) unit elbow direction perpendicular to n, before torso avoidance (left space)."""
-    u, v = reference_frame(n, p)
-    phi = swivel_angle(q, p)
-    e = np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v
-    if p.roll_weight:
-        e = e + p.roll_weight * cross(back_of_hand, n)
-    e = e - np.sum(e * n, axis=-1, keepdims=True) * n
-    return normalize(e)
+    k = _rules(p)
+    phi = _angles(q, k)[..., 2:]
+    return _elbow(n, _skew(n), _swivel_u(n, k.swivel_frame), np.cos(phi), np.sin(phi), p.roll_weight * back_of_hand)
 
 
 @dataclass(frozen=True)
@@ -239,6 +295,16 @@ class Torso:
     points: np.ndarray
     half_width: float
     half_depth: float
+
+    @cached_property
+    def segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The polyline's segment starts a and vectors ab (..., K-1, 3), |ab|^2 (..., K-1),
+        and 1 / semi-axes (..., 1, 3) (width, width, depth)."""
+        hw = np.asarray(self.half_width, dtype=float)[..., None]
+        hd = np.asarray(self.half_depth, dtype=float)[..., None]
+        a = self.points[..., :-1, :]
+        ab = self.points[..., 1:, :] - a
+        return a, ab, np.sum(ab * ab, axis=-1), np.concatenate([1.0 / hw, 1.0 / hw, 1.0 / hd], axis=-1)[..., None, :]
 
 
 def torso_shape(geom: ArmGeometry, p: NaturalArmParams) -> Torso:
@@ -258,39 +324,132 @@ def torso_shape(geom: ArmGeometry, p: NaturalArmParams) -> Torso:
     return Torso(pts, p.torso_half_width * half + p.torso_margin_m, p.torso_half_depth * half + p.torso_margin_m)
 
 
+def _torso_nearest(torso: Torso, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Penetration (..., N) of points x (..., N, 3) into the capsule (as :func:`torso_depth`)
+    and the nearest point's offset from the centre line in units of the semi-axes (..., N, 3)."""
+    a, ab, ab2, scale = torso.segments
+    rel = x[..., None, :] - a  # (..., N, S, 3)
+    t = _clip(np.sum(rel * ab, axis=-1) / ab2, 0.0, 1.0)
+    v = (rel - t[..., None] * ab) * scale
+    d2 = np.sum(v * v, axis=-1)
+    # the nearest segment of each point, as indices into the flattened (points, segments)
+    k = d2.argmin(axis=-1).ravel() + np.arange(0, d2.size, d2.shape[-1])
+    depth = 1.0 - np.sqrt(d2.reshape(-1).take(k).reshape(d2.shape[:-1]))
+    return depth, v.reshape(-1, 3).take(k, axis=0).reshape(d2.shape[:-1] + (3,))
+
+
+def _torso_normal(torso: Torso, offset: np.ndarray) -> np.ndarray:
+    """The capsule's outward normal at a nearest point's offset (from :func:`_torso_nearest`)."""
+    return _unit(offset * torso.segments[3][..., 0, :])
+
+
 def torso_depth(torso: Torso, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Penetration (>0 inside, in units of the semi-axes) of points x (..., N, 3) into the
     capsule (one for all, or row n's for x[..., n, :]), and the outward normal there."""
-    hw = np.asarray(torso.half_width, dtype=float)[..., None]
-    hd = np.asarray(torso.half_depth, dtype=float)[..., None]
-    scale = np.concatenate([1.0 / hw, 1.0 / hw, 1.0 / hd], axis=-1)[..., None, :]  # (1 | N, 1, 3)
-    a = torso.points[..., :-1, :]
-    ab = torso.points[..., 1:, :] - a
-    rel = x[..., None, :] - a  # (..., N, S, 3)
-    t = np.clip(np.sum(rel * ab, axis=-1) / np.sum(ab * ab, axis=-1), 0.0, 1.0)
-    v = (rel - t[..., None] * ab) * scale
-    d2 = np.sum(v * v, axis=-1)
-    k = np.argmin(d2, axis=-1)[..., None]
-    best = np.take_along_axis(v, k[..., None], axis=-2)[..., 0, :]
-    depth = 1.0 - np.sqrt(np.take_along_axis(d2, k, axis=-1)[..., 0])
-    return depth, normalize(best * scale[..., 0, :])
+    depth, offset = _torso_nearest(torso, np.asarray(x, dtype=float))
+    return depth, _torso_normal(torso, offset)
 
 
 def avoid_torso(torso: Torso, sh: np.ndarray, wrist: np.ndarray, n: np.ndarray, along: np.ndarray,
                 radius: np.ndarray, e: np.ndarray, steps: int) -> np.ndarray:
     """Push the elbow direction e out of the torso capsule (all left space, vt1 frame).
     The push fades out as the arm straightens (radius -> 0), where turning the elbow
-    about the axis no longer moves it: no fast upper-arm roll for nothing."""
-    fade = (radius / (radius + AVOID_RADIUS_M))[:, None]
-    centre = sh + along[:, None] * n
-    _, away = torso_depth(torso, centre)  # away from the torso, seen from the circle's centre
+    about the axis no longer moves it: no fast upper-arm roll for nothing. Points (..., 3),
+    along and radius (...,)."""
+    gain = AVOID_GAIN * (radius / (radius + AVOID_RADIUS_M))[..., None]
+    radius = radius[..., None]
+    centre = sh + along[..., None] * n
+    # step one also asks for the circle's centre (the push's second direction, "away")
+    x = np.empty((3,) + e.shape)
+    x[2] = centre
+    away = None
     for _ in range(steps):
-        elbow = centre + radius[:, None] * e
-        depth, normal = torso_depth(torso, np.stack([elbow, 0.5 * (elbow + wrist)]))  # (2, N)
-        push = np.maximum(depth, 0.0)[..., None] * (normal + away)
-        e = e + (AVOID_GAIN * fade) * (push[0] + push[1])
-        e = normalize(e - np.sum(e * n, axis=-1, keepdims=True) * n)
+        np.add(centre, radius * e, out=x[0])
+        np.multiply(0.5, x[0] + wrist, out=x[1])
+        depth, offset = _torso_nearest(torso, x)
+        if (depth[:2] <= 0.0).all():  # no push, now or in a later step (e stays put)
+            break
+        normal = _torso_normal(torso, offset)
+        if away is None:
+            away, x = normal[2], x[:2]
+        push = np.maximum(depth[:2], 0.0)[..., None] * (normal[:2] + away)
+        e = e + gain * (push[0] + push[1])
+        e = _unit(e - _dot(e, n) * n)
     return e
+
+
+@dataclass(frozen=True)
+class ArmRows:
+    """The arms of B avatars, S sides each (both: left then right; or one), with each
+    side's rest geometry, so one call solves every arm: the right arms run in left space
+    like the left ones. Built by :func:`arm_rows`; geometry (S, ...) for one skeleton,
+    (B, S, ...) for a batch of skeletons: it broadcasts against the tick's (B, S, ...)."""
+
+    bones: np.ndarray  # (..., S, 5, 3) rest offsets of sternoclavicular .. radiocarpal
+    outward: np.ndarray  # (S,) +1 left, -1 right
+    torso: Torso  # points (..., S, K, 3), semi-axes (..., S)
+    joints: np.ndarray  # (S, 5): each side's sternoclavicular .. radiocarpal
+
+    def side(self, k: int) -> ArmRows:
+        """The rows of one side (0 left, 1 right) alone."""
+        t, sel = self.torso, slice(k, k + 1)
+        return ArmRows(self.bones[..., sel, :, :], self.outward[sel],
+                       Torso(t.points[..., sel, :, :], t.half_width[..., sel], t.half_depth[..., sel]),
+                       self.joints[sel])
+
+    @cached_property
+    def upper(self) -> np.ndarray:
+        return self.bones[..., 3, :]
+
+    @cached_property
+    def lower(self) -> np.ndarray:
+        return self.bones[..., 4, :]
+
+    @cached_property
+    def mirror(self) -> np.ndarray:
+        """(S, 3) multiplier into left space."""
+        m = np.ones((len(self.outward), 3))
+        m[:, 0] = self.outward
+        return m
+
+    @cached_property
+    def rest_shoulder(self) -> np.ndarray:
+        """(..., S, 3) the shoulder's rest position in vt1's frame (real side)."""
+        return self.bones[..., 0, :] + self.bones[..., 1, :] + self.bones[..., 2, :]
+
+    @cached_property
+    def length(self) -> np.ndarray:
+        """(..., S, 1) upper arm + forearm, m."""
+        return (np.linalg.norm(self.upper, axis=-1) + np.linalg.norm(self.lower, axis=-1))[..., None]
+
+    @cached_property
+    def hinge(self) -> tuple[np.ndarray, ...]:
+        """(..., S) constants of :func:`~.chains.hinge_angle_for_reach` for the elbow:
+        |upper|^2, |lower|^2, ux lx, r, phi0."""
+        (ex, ey, ez), (fx, fy, fz) = np.moveaxis(self.upper, -1, 0), np.moveaxis(self.lower, -1, 0)
+        a_coef = ey * fy + ez * fz
+        b_coef = -(ez * fy - ey * fz)
+        return (np.sum(self.upper * self.upper, axis=-1), np.sum(self.lower * self.lower, axis=-1), ex * fx,
+                np.hypot(a_coef, b_coef), np.arctan2(b_coef, a_coef))
+
+    @cached_property
+    def signs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(S, 9) clavicle gather signs; (S, 3) outward x mirror; (S, 9) mirror, three times
+        (the shoulder frame's columns hinge axis x outward, arm axis, elbow, into the real side)."""
+        om = self.mirror * self.outward[:, None]
+        return _clavicle_sign(self.outward), om, np.concatenate([om, self.mirror, self.mirror], axis=-1)
+
+
+def arm_rows(skeleton, params: NaturalArmParams, b: int) -> ArmRows:
+    """Both arms' rows of one :class:`~avatar_server.skeleton.Skeleton` (they broadcast
+    against any number of avatars; b is not needed) or of a
+    :class:`~avatar_server.solvers.batch.SkeletonBatch` of b skeletons."""
+    joints = np.array([ArmGeometry(skeleton, side).joints for side in "lr"])
+    torsos = [torso_shape(ArmGeometry(skeleton, side), params) for side in "lr"]
+    torso = Torso(np.stack([t.points for t in torsos], axis=-3),
+                  np.stack([np.asarray(t.half_width, dtype=float) for t in torsos], axis=-1),
+                  np.stack([np.asarray(t.half_depth, dtype=float) for t in torsos], axis=-1))
+    return ArmRows(skeleton.offsets_m[..., joints, :], np.array([1.0, -1.0]), torso, joints)
 
 
 def solve_arm_natural(
@@ -307,9 +466,9 @@ def solve_arm_natural(
     clavicle hangs); wrist_target (B, 3) m and hand_rot (B, 3, 3): the hand segment's
     world frame from its sensor. Returns (B,) bool: wrist target reached."""
     one = arm_rows(geom.skeleton, params, len(vt1_pos)).side(0 if geom.outward > 0 else 1)
-    rot, reached = _solve_rows(one, vt1_rot, vt1_pos, wrist_target, hand_rot, params)
-    local_rot[:, geom.joints[[0, 2, 3, 4]]] = rot
-    return reached
+    rot, reached = _solve_rows(one, vt1_rot, vt1_pos, wrist_target[:, None], hand_rot[:, None], params)
+    local_rot[:, geom.joints[[0, 2, 3, 4]]] = rot[:, 0]
+    return reached[:, 0]
 
 
 def solve_arms_natural(
@@ -324,51 +483,67 @@ def solve_arms_natural(
     """Both arms of B avatars in one call: wrist_target (B, 2, 3) m and hand_rot
     (B, 2, 3, 3), left then right, otherwise as :func:`solve_arm_natural`. Returns (B, 2)
     bool: each wrist target reached."""
+    rot, reached = _solve_rows(rows, vt1_rot, vt1_pos, wrist_target, hand_rot, params)
     b = len(vt1_pos)
-    two = np.concatenate
-    rot, reached = _solve_rows(rows, two([vt1_rot, vt1_rot]), two([vt1_pos, vt1_pos]),
-                               two([wrist_target[:, 0], wrist_target[:, 1]]),
-                               two([hand_rot[:, 0], hand_rot[:, 1]]), params)
-    rot = rot.reshape(2, b, 4, 3, 3)
-    for k in range(2):
-        local_rot[:, rows.joints[k, [0, 2, 3, 4]]] = rot[k]
-    return reached.reshape(2, b).T
+    local_rot[:, rows.joints[:, [0, 2, 3, 4]].ravel()] = rot.reshape(b, -1, 3, 3)
+    return reached
 
 
 def _solve_rows(rows: ArmRows, vt1_rot: np.ndarray, vt1_pos: np.ndarray, wrist_target: np.ndarray,
                 hand_rot: np.ndarray, p: NaturalArmParams) -> tuple[np.ndarray, np.ndarray]:
-    """The arm rules for N rows: (N, 4, 3, 3) sternoclavicular, shoulder, elbow and wrist
-    local rotations, and (N,) bool wrist target reached."""
+    """The arm rules for B avatars' S arms: wrist_target (B, S, 3), hand_rot (B, S, 3, 3);
+    returns (B, S, 4, 3, 3) sternoclavicular, shoulder, elbow and wrist local rotations,
+    and (B, S) bool wrist target reached. Vectors in left space, vt1 frame, unless named _p
+    (the real side)."""
+    k = _rules(p)
     m = rows.mirror
-    q = hand_features(rows, vt1_rot, vt1_pos, wrist_target)
-    clav = clavicle_rotation(rows, q, p)
-    sh_pos, parent_rot = shoulder_position(rows, vt1_rot, vt1_pos, clav)
-    # the arm in left space, vt1 frame
-    sh = np.einsum("bji,bj->bi", vt1_rot, sh_pos - vt1_pos) * m
-    wr = np.einsum("bji,bj->bi", vt1_rot, wrist_target - vt1_pos) * m
+    clav_sign, om, frame_sign = rows.signs
+    wr = _in_vt1(vt1_rot, vt1_pos, wrist_target) * m
+    q = (wr - rows.rest_shoulder * m) / rows.length
+    ang = _angles(q, k)  # clavicle elevation and protraction, elbow swivel
+    cos, sin = np.cos(ang), np.sin(ang)
+    clav = _clavicle_from_trig(cos, sin, clav_sign)
+    bones = rows.bones
+    # the shoulder after the clavicle (the acromioclavicular joint stays at rest)
+    acro_sh = bones[..., 1, :] + bones[..., 2, :]
+    sh = (bones[..., 0, :] + (clav @ acro_sh[..., None])[..., 0]) * m
     w = wr - sh
-    dist = norm(w)
-    n = np.where(dist[:, None] > 1e-9, w / np.maximum(dist, 1e-12)[:, None], np.array([0.0, -1.0, 0.0]))
-    flex, reached = hinge_angle_for_reach(rows.upper, rows.lower, dist, ELBOW_SIGN)
-    w0 = bone_end(rows.upper, rows.lower, flex, ELBOW_SIGN)
-    d0 = norm(w0)
-    along = np.sum(w0 * rows.upper, axis=-1) / d0
-    radius = np.sqrt(np.maximum(np.sum(rows.upper * rows.upper, axis=-1) - along**2, 0.0))
-    outward = rows.outward[:, None]
-    back = np.einsum("bji,bj->bi", vt1_rot, hand_rot[:, :, 0]) * outward * m
-    e = elbow_direction(n, q, back, p)
+    dist = np.sqrt(np.sum(w * w, axis=-1))
+    n = np.where(dist[..., None] > 1e-9, w / np.maximum(dist, 1e-12)[..., None], np.array([0.0, -1.0, 0.0]))
+    # elbow flexion: chains.hinge_angle_for_reach with the rows' constants
+    uu, ll, exfx, r, phi0 = rows.hinge
+    c = (0.5 * (dist**2 - uu - ll) - exfx) / r
+    reached = np.abs(c) <= 1.0
+    flex = phi0 + np.arccos(_clip(c, -1.0, 1.0))
+    cf, sf = np.cos(flex)[..., None, None], np.sin(flex)[..., None, None]
+    elbow = _RX_ONE + cf * _RX_COS + sf * _RX_SIN
+    upper = rows.upper
+    w0 = upper + (elbow @ rows.lower[..., None])[..., 0]  # the bent arm's wrist, shoulder frame
+    d0 = np.sqrt(np.sum(w0 * w0, axis=-1))
+    along = np.sum(w0 * upper, axis=-1) / d0
+    radius = np.sqrt(np.maximum(uu - along**2, 0.0))
+    # elbow direction: swivel about n from the reference, forearm roll, torso
+    n_cross = _skew(n)
+    roll = (hand_rot[..., :, 0] @ vt1_rot) * (om * p.roll_weight)  # roll weight x back of hand
+    e = _elbow(n, n_cross, _swivel_u(n, k.swivel_frame), cos[..., 2:], sin[..., 2:], roll)
     if p.avoid_steps:
-        e = avoid_torso(rows.torso, sh, np.where(reached[:, None], wr, sh + n * d0[:, None]),
-                        n, along, radius, e, p.avoid_steps)
-    # back to the real side; then into the shoulder's parent (acromioclavicular) frame
-    n_p = np.einsum("bji,bj->bi", clav, n * m)
-    b_p = np.einsum("bji,bj->bi", clav, cross(n, e) * outward * m)
-    x_axis = np.array([1.0, 0.0, 0.0])
-    bent = frame_from_axes(np.broadcast_to(x_axis, w0.shape), w0)  # the bent arm's hinge and axis
-    out = np.empty((len(w), 4, 3, 3))
-    out[:, 0] = clav
-    out[:, 1] = frame_from_axes(b_p, n_p) @ np.swapaxes(bent, -1, -2)
-    out[:, 2] = hinge(flex, ELBOW_SIGN)
-    forearm_world = parent_rot @ out[:, 1] @ out[:, 2]
-    out[:, 3] = np.swapaxes(forearm_world, -1, -2) @ hand_rot
+        wrist = np.where(reached[..., None], wr, sh + n * d0[..., None])
+        e = avoid_torso(rows.torso, sh, wrist, n, along, radius, e, p.avoid_steps)
+    # The shoulder takes the bent arm's frame (frame_from_axes(+X, w0)) onto the frame of
+    # hinge axis n x e, arm axis n and elbow e, in the real side's vt1 frame (mirrored
+    # columns: the right's hinge axis flips); the clavicle then carries vt1 into the
+    # shoulder's parent frame.
+    hinge_axis = (n_cross @ e[..., None])[..., 0]
+    target = (np.concatenate([hinge_axis, n, e], axis=-1) * frame_sign).reshape(e.shape + (3,))
+    y = w0 / d0[..., None]
+    s = np.sqrt(np.sum(y[..., 1:] * y[..., 1:], axis=-1, keepdims=True))
+    ys = y / s
+    bent_t = (np.concatenate([y, s, ys * y[..., :1], ys], axis=-1)[..., _BENT_IDX] * _BENT_SIGN).reshape(e.shape + (3,))
+    arm = np.swapaxes(target, -1, -2) @ bent_t  # shoulder in the vt1 frame (real side)
+    out = np.empty(e.shape[:-1] + (4, 3, 3))
+    out[..., 0, :, :] = clav
+    np.matmul(np.swapaxes(clav, -1, -2), arm, out=out[..., 1, :, :])
+    out[..., 2, :, :] = elbow
+    forearm_world = vt1_rot[:, None] @ arm @ elbow
+    np.matmul(np.swapaxes(forearm_world, -1, -2), hand_rot, out=out[..., 3, :, :])
     return out, reached
