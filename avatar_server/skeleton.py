@@ -155,6 +155,11 @@ class Skeleton:
             depth[j] = 0 if p < 0 else depth[p] + 1
         return tuple(np.flatnonzero(depth == d) for d in range(depth.max() + 1))
 
+    @cached_property
+    def fk_plan(self) -> FkPlan:
+        """The joints in level order for :func:`forward_kinematics`."""
+        return FkPlan(self.parents, self.offsets_m)
+
     def descendants(self, joint: int) -> np.ndarray:
         """Indices of every joint below ``joint`` (not including it)."""
         inside = np.zeros(self.n_joints, dtype=bool)
@@ -169,6 +174,12 @@ class Skeleton:
         return replace(self, offsets_m=np.array(offsets_m, dtype=float))
 
 
+_FK_LARGE = 64
+"""From this many poses on, :func:`forward_kinematics` works batch-last (see there)..."""
+_FK_CHUNK = 256
+"""... on this many at a time."""
+
+
 def forward_kinematics(
     skeleton: Skeleton, local_rot: np.ndarray, root_pos_m: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -177,27 +188,106 @@ def forward_kinematics(
     local_rot: (..., J, 3, 3) rotation matrices or (..., J, 4) quaternions (w, x, y, z).
     root_pos_m: (..., 3) world position of the root joint.
     Returns (world_rot (..., J, 3, 3), world_pos_m (..., J, 3)).
+
+    The tree is walked level by level. For a few poses (a live tick) each level is one
+    product of the parents' 3 x 4 world transforms by the level's 4 x 4 local ones
+    ([rotation, offset; 0 0 0 1]), with the joints in level order so that a level, and
+    mostly its parents, are slices: few numpy calls. For many poses (a crowd, a clip)
+    the poses are the last axis and the 3 x 3 products are written out entry by entry:
+    numpy's matrix product costs about 0.1 us per small matrix, the entry-wise sums a
+    quarter of that.
     """
     local_rot = np.asarray(local_rot, dtype=float)
     if local_rot.shape[-1] == 4:
         local_rot = matrix_from_quat(local_rot)
     batch = local_rot.shape[:-3]
-    world_rot = np.empty(batch + (skeleton.n_joints, 3, 3))
-    world_pos = np.empty(batch + (skeleton.n_joints, 3))
-    offsets = skeleton.offsets_m
-    parents = skeleton.parents
-    levels = skeleton.levels
-    root = levels[0]
-    world_rot[..., root, :, :] = local_rot[..., root, :, :]
-    world_pos[..., root, :] = np.asarray(root_pos_m, dtype=float)[..., None, :]
-    for idx in levels[1:]:
-        par = parents[idx]
-        prot = world_rot[..., par, :, :]
-        world_rot[..., idx, :, :] = prot @ local_rot[..., idx, :, :]
-        world_pos[..., idx, :] = world_pos[..., par, :] + np.einsum(
-            "...ij,...j->...i", prot, offsets[idx]
-        )
+    n_joints = local_rot.shape[-3]
+    rot = local_rot.reshape((-1, n_joints, 3, 3))
+    root = np.broadcast_to(np.asarray(root_pos_m, dtype=float).reshape((-1, 3)), (len(rot), 3))
+    if len(rot) >= _FK_LARGE:
+        world_rot, world_pos = _fk_batch_last(skeleton, rot, root)
+    else:
+        world_rot, world_pos = _fk_level_order(skeleton, rot, root)
+    return world_rot.reshape(batch + (n_joints, 3, 3)), world_pos.reshape(batch + (n_joints, 3))
+
+
+def _fk_level_order(skeleton: Skeleton, rot: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`forward_kinematics` of N poses (N, J, 3, 3), roots (N, 3): 3 x 4 world
+    transforms in level order; returns views of one (N, J, 3, 4) array."""
+    plan = skeleton.fk_plan if isinstance(skeleton, Skeleton) else FkPlan(skeleton.parents, skeleton.offsets_m)
+    n, n_joints = rot.shape[:2]
+    local = np.empty((n, n_joints, 4, 4))
+    local[..., :3, :3] = rot[:, plan.order]
+    local[..., :3, 3] = plan.offsets.reshape((-1, n_joints, 3))
+    local[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
+    world = np.empty((n, n_joints, 3, 4))
+    roots = slice(0, plan.n_roots)
+    world[:, roots] = local[:, roots, :3]
+    world[:, roots, :, 3] = root[:, None]
+    for joints, parents in plan.steps:
+        par = world.take(parents, axis=1) if isinstance(parents, np.ndarray) else world[:, parents]
+        np.matmul(par, local[:, joints], out=world[:, joints])
+    world = world[:, plan.inverse]
+    return world[..., :3], world[..., 3]
+
+
+def _fk_batch_last(skeleton: Skeleton, rot: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`forward_kinematics` of N poses (N, J, 3, 3), roots (N, 3), with the poses
+    the last axis: 3 x 4 world transforms (J, 3, 4, n) for chunks of n poses (a chunk's
+    arrays stay small enough to be reused rather than mapped afresh on every call)."""
+    n_poses, n_joints = rot.shape[:2]
+    offsets = np.asarray(skeleton.offsets_m, dtype=float)  # (J, 3) or one skeleton per pose (N, J, 3)
+    offsets = np.moveaxis(offsets, 0, -1) if offsets.ndim == 3 else offsets[..., None]  # (J, 3, N | 1)
+    levels, parents = skeleton.levels, skeleton.parents
+    world_rot = np.empty((n_poses, n_joints, 3, 3))
+    world_pos = np.empty((n_poses, n_joints, 3))
+    for start in range(0, n_poses, _FK_CHUNK):
+        sel = slice(start, min(start + _FK_CHUNK, n_poses))
+        local = np.empty((n_joints, 3, 4, sel.stop - start))
+        local[:, :, :3] = np.moveaxis(rot[sel], 0, -1)
+        local[:, :, 3] = offsets[..., sel] if offsets.shape[-1] > 1 else offsets
+        world = np.empty_like(local)
+        world[levels[0]] = local[levels[0]]
+        world[levels[0], :, 3] = root[sel].T
+        for idx in levels[1:]:
+            par, child = world[parents[idx]], local[idx]
+            out = par[:, :, 0, None] * child[:, None, 0]
+            out += par[:, :, 1, None] * child[:, None, 1]
+            out += par[:, :, 2, None] * child[:, None, 2]
+            out[:, :, 3] += par[:, :, 3]
+            world[idx] = out
+        world = np.moveaxis(world, -1, 0)
+        world_rot[sel], world_pos[sel] = world[..., :3], world[..., 3]
     return world_rot, world_pos
+
+
+class FkPlan:
+    """The joints of a tree in level order for :func:`forward_kinematics`: ``order`` (J,)
+    the joint indices by depth, ``inverse`` its inverse permutation, ``offsets`` (..., J, 3)
+    in that order, and per level below the roots (a slice of the order, its parents as a
+    slice or an index array into the order)."""
+
+    def __init__(self, parents: np.ndarray, offsets: np.ndarray) -> None:
+        depth = np.zeros(len(parents), dtype=np.int64)
+        for j, p in enumerate(parents):
+            depth[j] = 0 if p < 0 else depth[p] + 1
+        self.order = np.argsort(depth, kind="stable")
+        self.inverse = np.argsort(self.order)
+        self.offsets = np.asarray(offsets, dtype=float)[..., self.order, :]
+        self.n_roots = int(np.sum(depth == 0))
+        self.steps: list[tuple[slice, slice | np.ndarray]] = []
+        start = self.n_roots
+        for d in range(1, int(depth.max(initial=0)) + 1):
+            stop = start + int(np.sum(depth == d))
+            par = self.inverse[parents[self.order[start:stop]]]
+            if np.all(par == par[0]):
+                spec: slice | np.ndarray = slice(int(par[0]), int(par[0]) + 1)  # one parent: broadcast
+            elif np.all(np.diff(par) == 1):
+                spec = slice(int(par[0]), int(par[-1]) + 1)
+            else:
+                spec = par
+            self.steps.append((slice(start, stop), spec))
+            start = stop
 
 
 # --- building a skeleton from body dimensions --------------------------------

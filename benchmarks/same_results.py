@@ -30,8 +30,8 @@ from avatar_server.solvers.inputs import HeldSamples, hold_invalid
 from avatar_server.transforms import matrix_from_rotvec
 
 DEV = Path("/work/shared/mocap/dev")
-CLIPS = ("accad_female1_a05_pickupbox.bvh", "bandai1_punch_normal_001.bvh", "bandai2_raise-up-both-hands_elderly_001.bvh",
-         "cmu_01_01.bvh")
+CLIPS = ("accad_female1_a05_pickupbox.bvh", "bandai1_punch_normal_001.bvh",
+         "bandai2_raise-up-both-hands_elderly_001.bvh", "cmu_01_01.bvh")
 TICKS = {1: 120, 8: 60, 1000: 4}
 
 

@@ -280,6 +280,30 @@ def test_batch_shapes_and_quaternions_agree_with_matrices(batch):
         np.testing.assert_allclose(r1, rot_q.reshape(-1, SKEL.n_joints, 3, 3)[n], atol=1e-12)
 
 
+def test_fk_of_many_poses_batch_last_equals_the_level_order_path():
+    """From _FK_LARGE poses on forward_kinematics works batch-last, in chunks of
+    _FK_CHUNK: the same frames as the level-order path of few poses (1e-12), also for a
+    batch of skeletons of different sizes."""
+    from avatar_server import skeleton as sk
+    from avatar_server.solvers.batch import SkeletonBatch
+
+    rng = np.random.default_rng(4)
+    n = sk._FK_CHUNK + 7
+    assert n >= sk._FK_LARGE
+    local = matrix_from_quat(random_local(rng, (n,)))
+    root = rng.normal(size=(n, 3))
+    many = forward_kinematics(SKEL, local, root)
+    for a, b in zip(many, sk._fk_level_order(SKEL, local, root), strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-12)
+    skels = [build_skeleton(BodyDimensions(height=1.5 + 0.5 * k / n)) for k in range(n)]
+    batch = SkeletonBatch(skels)
+    mixed = sk._fk_batch_last(batch, local, root)
+    for a, b in zip(mixed, sk._fk_level_order(batch, local, root), strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-12)
+    for k in (0, n - 1):
+        np.testing.assert_allclose(mixed[1][k], forward_kinematics(skels[k], local[k], root[k])[1], atol=1e-12)
+
+
 def test_fk_keeps_bone_lengths():
     rng = np.random.default_rng(3)
     _, pos = forward_kinematics(SKEL, random_local(rng, (10,)), rng.normal(size=(10, 3)))
