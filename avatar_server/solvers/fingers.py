@@ -13,7 +13,9 @@ from functools import cached_property
 import numpy as np
 
 from ..skeleton import Skeleton
-from ..transforms import matrix_from_rotvec, normalize
+from ..transforms import normalize
+
+_EYE3 = np.eye(3)
 
 RELAXED_DEG = {"carpometacarpal": 0.0, "metacarpophalangeal": 12.0, "proximal": 15.0, "distal": 8.0,
                "thumb": 8.0}
@@ -60,12 +62,33 @@ class HandGeometry:
     def fist_rad(self) -> np.ndarray:
         return np.radians([FIST_DEG[_kind(self.skeleton.names[j])] for j in self.joints])
 
+    @cached_property
+    def curl_axes(self) -> tuple[np.ndarray, np.ndarray]:
+        """[axis]x and [axis]x^2 of every joint (:func:`_curl`)."""
+        return _curl(self.axes)
+
+
+def _curl(axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """[k]x and [k]x^2 (N, 3, 3) of unit axes k (N, 3): Rodrigues' rotation by t about k is
+    I + sin(t) [k]x + (1 - cos(t)) [k]x^2."""
+    k = np.swapaxes(np.cross(axes[:, None, :], _EYE3), -1, -2)  # column j: axis x e_j
+    return k, k @ k
+
+
+def _rotations(k: np.ndarray, k2: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """(B, N, 3, 3) rotations by angle (B, N) rad about the axes of :func:`_curl`."""
+    return _EYE3 + np.sin(angle)[..., None, None] * k + (1.0 - np.cos(angle))[..., None, None] * k2
+
+
+def _grip(grip: np.ndarray) -> np.ndarray:
+    """Grip clipped to 0..1, NaN as 0 (fmax and fmin skip NaN)."""
+    return np.fmin(np.fmax(np.asarray(grip, dtype=float), 0.0), 1.0)
+
 
 def solve_fingers(geom: HandGeometry, grip: np.ndarray, local_rot: np.ndarray) -> None:
     """Fill the finger joints of one hand in ``local_rot`` (B, J, 3, 3); grip (B,) in 0..1."""
-    g = np.clip(np.nan_to_num(np.asarray(grip, dtype=float)), 0.0, 1.0)[:, None]
-    angle = geom.relaxed_rad + g * (geom.fist_rad - geom.relaxed_rad)  # (B, N)
-    local_rot[:, geom.joints] = matrix_from_rotvec(geom.axes * angle[..., None])
+    angle = geom.relaxed_rad + _grip(grip)[:, None] * (geom.fist_rad - geom.relaxed_rad)  # (B, N)
+    local_rot[:, geom.joints] = _rotations(*geom.curl_axes, angle)
 
 
 @dataclass(frozen=True)
@@ -95,9 +118,20 @@ class BothHands:
         """0 (left) or 1 (right) for each of :attr:`joints`."""
         return np.repeat([0, 1], [len(h.joints) for h in self.hands])
 
+    @cached_property
+    def curl_by_side(self) -> np.ndarray:
+        """(2, N) grip (left, right) to curl angle of each joint: :attr:`curl_rad` in its
+        side's row, zero in the other."""
+        out = np.zeros((2, len(self.joints)))
+        out[self.side_of_joint, np.arange(len(self.joints))] = self.curl_rad
+        return out
+
+    @cached_property
+    def curl_axes(self) -> tuple[np.ndarray, np.ndarray]:
+        return _curl(self.axes)
+
 
 def solve_both_hands(hands: BothHands, grip: np.ndarray, local_rot: np.ndarray) -> None:
     """:func:`solve_fingers` for both hands at once; grip (B, 2) in 0..1, left then right."""
-    g = np.clip(np.nan_to_num(np.asarray(grip, dtype=float)), 0.0, 1.0)[:, hands.side_of_joint]  # (B, 2N)
-    angle = hands.relaxed_rad + g * hands.curl_rad
-    local_rot[:, hands.joints] = matrix_from_rotvec(hands.axes * angle[..., None])
+    angle = hands.relaxed_rad + _grip(grip) @ hands.curl_by_side  # (B, N): one non-zero term per joint
+    local_rot[:, hands.joints] = _rotations(*hands.curl_axes, angle)
