@@ -19,6 +19,7 @@ import numpy as np
 from .sensors import Role, SensorFrames
 from .skeleton import BodyDimensions, Skeleton, build_skeleton
 from .transforms import (
+    EPS,
     matrix_from_quat,
     normalize,
     quat_from_matrix,
@@ -85,12 +86,56 @@ def segment_frames(frames: SensorFrames, mounts: dict[Role, Mount]) -> tuple[np.
     Returns (world_from_segment rotations (F, 4, 3, 3), segment joint positions (F, 4, 3) m),
     indexed by :class:`Role`.
     """
-    r_ws = matrix_from_quat(frames.orientation_wxyz)  # (F, 4, 3, 3)
-    r_sg = np.stack([matrix_from_quat(mounts[r].sensor_from_segment_wxyz) for r in Role])
-    p_sg = np.stack([mounts[r].segment_in_sensor_m for r in Role])
+    r_ws = _rotations(frames.orientation_wxyz)  # (F, 4, 3, 3)
+    r_sg, p_sg = _mount_arrays(mounts)
     rot = r_ws @ r_sg
     pos = frames.position_m + np.einsum("frij,rj->fri", r_ws, p_sg)
     return rot, pos
+
+
+# matrix_from_quat's entries 1 - 2 (yy + zz), 2 (xy - wz), ... as 1 or 0 plus twice a signed
+# sum of two of the 16 products q_i q_j (row-major (w, x, y, z) x (w, x, y, z)): the same
+# arithmetic in a few whole-array calls (a tick has four sensors per avatar)
+_QM_DIAG = np.eye(3).ravel()
+_QM_A = np.array([10, 6, 7, 6, 5, 11, 7, 11, 5])  # yy xy xz | xy xx yz | xz yz xx
+_QM_B = np.array([15, 3, 2, 3, 15, 1, 2, 1, 10])  # zz wz wy | wz zz wx | wy wx yy
+_QM_SIGN_B = np.array([-1.0, -1.0, 1.0, 1.0, -1.0, -1.0, -1.0, 1.0, -1.0])
+_QM_SIGN_A = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, 1.0, 1.0, 1.0, -1.0])
+
+
+def _rotations(q: np.ndarray) -> np.ndarray:
+    """:func:`~avatar_server.transforms.matrix_from_quat` of (..., 4) quaternions (w, x, y, z)."""
+    q = np.asarray(q, dtype=float)
+    n = np.sqrt(np.add.reduce(q * q, axis=-1, keepdims=True))
+    if (n < EPS).any():
+        q = quat_normalize(q)
+    else:
+        q = q / n
+    prod = (q[..., :, None] * q[..., None, :]).reshape(q.shape[:-1] + (16,))
+    # into a C-ordered array: the gathers' results are laid out index-axis first, and the
+    # products downstream (einsum) sum in another order on other layouts
+    flat = np.empty(q.shape[:-1] + (9,))
+    np.add(_QM_DIAG, 2.0 * (prod[..., _QM_A] * _QM_SIGN_A + prod[..., _QM_B] * _QM_SIGN_B), out=flat)
+    return flat.reshape(q.shape[:-1] + (3, 3))
+
+
+def _mount_arrays(mounts: dict[Role, Mount]) -> tuple[np.ndarray, np.ndarray]:
+    """sensor_from_segment rotations (4, 3, 3) and segment positions in the sensors (4, 3)
+    of the mounts, by role; kept for the mounts last asked for (a solver asks with the same
+    Mount objects every tick; a Mount's arrays are not changed in place)."""
+    ms = tuple(mounts[r] for r in Role)
+    key = tuple(map(id, ms))
+    hit = _MOUNT_CACHE.get(key)
+    if hit is None or any(a is not b for a, b in zip(hit[0], ms, strict=True)):
+        if len(_MOUNT_CACHE) >= 32:
+            _MOUNT_CACHE.clear()
+        hit = (ms, _rotations(np.array([m.sensor_from_segment_wxyz for m in ms])),
+               np.array([m.segment_in_sensor_m for m in ms], dtype=float))
+        _MOUNT_CACHE[key] = hit  # holds the mounts: their ids stay theirs while cached
+    return hit[1], hit[2]
+
+
+_MOUNT_CACHE: dict[tuple[int, ...], tuple[tuple[Mount, ...], np.ndarray, np.ndarray]] = {}
 
 
 @dataclass(frozen=True)

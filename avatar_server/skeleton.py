@@ -213,7 +213,7 @@ def forward_kinematics(
 
 def _fk_level_order(skeleton: Skeleton, rot: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """:func:`forward_kinematics` of N poses (N, J, 3, 3), roots (N, 3): 3 x 4 world
-    transforms in level order; returns views of one (N, J, 3, 4) array."""
+    transforms in level order."""
     plan = skeleton.fk_plan if isinstance(skeleton, Skeleton) else FkPlan(skeleton.parents, skeleton.offsets_m)
     n, n_joints = rot.shape[:2]
     local = np.empty((n, n_joints, 4, 4))
@@ -228,7 +228,7 @@ def _fk_level_order(skeleton: Skeleton, rot: np.ndarray, root: np.ndarray) -> tu
         par = world.take(parents, axis=1) if isinstance(parents, np.ndarray) else world[:, parents]
         np.matmul(par, local[:, joints], out=world[:, joints])
     world = world[:, plan.inverse]
-    return world[..., :3], world[..., 3]
+    return np.ascontiguousarray(world[..., :3]), np.ascontiguousarray(world[..., 3])
 
 
 def _fk_batch_last(skeleton: Skeleton, rot: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -55,5 +55,12 @@ class HeldSamples:
         """This tick's frames with every bad sample replaced by that sensor's last good one."""
         if self.last is not None and len(self.last) == len(frames):
             frames = _merge_valid(frames, self.last)
+            # merged samples are finite (the last ones were held): what hold_invalid would
+            # still replace is a (near) zero quaternion; without one it changes nothing
+            ori = frames.orientation_wxyz
+            good = np.sqrt(np.add.reduce(ori * ori, axis=-1)) > 1e-6
+            if good.all():
+                self.last = SensorFrames(frames.t_s, frames.position_m, ori, good, frames.grip)
+                return self.last
         self.last = hold_invalid(frames)
         return self.last

@@ -485,7 +485,7 @@ def solve_arms_natural(
     bool: each wrist target reached."""
     rot, reached = _solve_rows(rows, vt1_rot, vt1_pos, wrist_target, hand_rot, params)
     b = len(vt1_pos)
-    local_rot[:, rows.joints[:, [0, 2, 3, 4]].ravel()] = rot.reshape(b, -1, 3, 3)
+    local_rot[:, rows.joints[:, [0, 2, 3, 4]].ravel()] = rot.reshape(b, 4 * len(rows.joints), 3, 3)
     return reached
 
 
