@@ -97,6 +97,7 @@ def segment_frames(frames: SensorFrames, mounts: dict[Role, Mount]) -> tuple[np.
 # sum of two of the 16 products q_i q_j (row-major (w, x, y, z) x (w, x, y, z)): the same
 # arithmetic in a few whole-array calls (a tick has four sensors per avatar)
 _QM_DIAG = np.eye(3).ravel()
+_QM_LARGE = 1024  # quaternion components (64 avatars' four sensors)
 _QM_A = np.array([10, 6, 7, 6, 5, 11, 7, 11, 5])  # yy xy xz | xy xx yz | xz yz xx
 _QM_B = np.array([15, 3, 2, 3, 15, 1, 2, 1, 10])  # zz wz wy | wz zz wx | wy wx yy
 _QM_SIGN_B = np.array([-1.0, -1.0, 1.0, 1.0, -1.0, -1.0, -1.0, 1.0, -1.0])
@@ -104,8 +105,11 @@ _QM_SIGN_A = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, 1.0, 1.0, 1.0, -1.0])
 
 
 def _rotations(q: np.ndarray) -> np.ndarray:
-    """:func:`~avatar_server.transforms.matrix_from_quat` of (..., 4) quaternions (w, x, y, z)."""
+    """:func:`~avatar_server.transforms.matrix_from_quat` of (..., 4) quaternions (w, x, y, z)
+    (itself for many: there the gathers cost more than the calls they save)."""
     q = np.asarray(q, dtype=float)
+    if q.size > _QM_LARGE:
+        return matrix_from_quat(q)
     n = np.sqrt(np.add.reduce(q * q, axis=-1, keepdims=True))
     if (n < EPS).any():
         q = quat_normalize(q)

@@ -36,7 +36,8 @@ def test_held_samples_skip_hold_invalid_only_when_it_would_change_nothing():
 
 
 def test_segment_rotations_are_matrix_from_quat_bit_for_bit_and_c_ordered():
-    q = np.random.default_rng(2).normal(size=(7, 4, 4))
-    q[0, 0] = 0.0
-    r = _rotations(q)
-    assert np.array_equal(r, matrix_from_quat(q)) and r.flags.c_contiguous
+    for n in (7, 300):  # the gather of few, matrix_from_quat itself for many
+        q = np.random.default_rng(2).normal(size=(n, 4, 4))
+        q[0, 0] = 0.0
+        r = _rotations(q)
+        assert np.array_equal(r, matrix_from_quat(q)) and r.flags.c_contiguous
