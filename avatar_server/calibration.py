@@ -231,3 +231,13 @@ def calibrate_from_pose(
         sensor_from_segment = r_sw @ world_from_avatar
         mounts[role] = Mount(seg_in_sensor, quat_from_matrix(sensor_from_segment))
     return Calibration(skel, mounts, heading)
+
+
+def stack_mounts(mounts: list[dict[Role, Mount]]) -> dict[Role, Mount]:
+    """B avatars' mounts as one per role with a leading avatar axis ((B, 3) positions,
+    (B, 4) (w, x, y, z) rotations): what :func:`segment_frames` takes to give each avatar
+    of a batch its own mounts."""
+    if not mounts:
+        raise ValueError("stacking mounts needs at least one avatar's")
+    return {r: Mount(np.stack([m[r].segment_in_sensor_m for m in mounts]),
+                     np.stack([m[r].sensor_from_segment_wxyz for m in mounts])) for r in Role}

@@ -15,12 +15,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..calibration import Mount, calibrate_from_pose, typical_mounts
+from ..calibration import Mount, calibrate_from_pose, stack_mounts, typical_mounts
 from ..errors import UsageError
 from ..recording.frames import frames_from_samples
 from ..sensors import Role, SensorFrames, SensorSample
 from ..skeleton import Skeleton, build_skeleton
 from ..solvers import make_solver
+from ..solvers.batch import SkeletonBatch
 from ..solvers.natural import CONTEXT_FLAGS
 from ..solvers.pose import Pose
 from .config import AvatarConfig
@@ -89,6 +90,9 @@ class Avatar:
 
     @property
     def group_key(self) -> tuple:
+        if self.cfg.solver in BODY_BATCHING_SOLVERS and self.cfg.source.kind in VIRTUAL_SOURCES:
+            # virtual actors never wait for hardware: all of them, whatever their bodies, in one batch
+            return (self.cfg.solver, "virtual")
         return (self.cfg.solver, self.data.label, self.cfg.body, self.id if self.calibration else None,
                 self.calibration)
 
@@ -105,14 +109,35 @@ def avatar_body_inputs(cfg: AvatarConfig, data: SourceData) -> tuple[Skeleton, d
     return build_skeleton(body), typical_mounts()
 
 
+BODY_BATCHING_SOLVERS = ("natural",)
+"""Solvers that solve avatars of different bodies (a skeleton batch) in one call."""
+
+VIRTUAL_SOURCES = ("recording", "bvh")
+"""Sources that deliver samples by themselves (replays, virtual actors): never waiting for
+hardware, so they can share a batch whose every member must be ready to solve."""
+
+
 class SolveGroup:
-    """Avatars solved together in one batch by one solver (same skeleton and mounts)."""
+    """Avatars solved together in one batch by one solver: the same skeleton and mounts,
+    or, for a body-batching solver, any bodies (a skeleton batch, one row per member)."""
 
     def __init__(self, key: tuple, first: Avatar) -> None:
         self.key = key
         self.members: list[Avatar] = [first]
-        self.solver = make_solver(first.cfg.solver, first.skeleton, first.mounts, first.floor_y_m)
-        self.skeleton = first.skeleton
+        self.rebuild()
+
+    def rebuild(self) -> None:
+        """A fresh solver for the members as they are now (after a join, leave or calibration)."""
+        m = self.members
+        first = m[0]
+        same = all(a.skeleton is first.skeleton and a.mounts is first.mounts and a.floor_y_m == first.floor_y_m
+                   for a in m[1:])
+        if same:
+            self.solver = make_solver(first.cfg.solver, first.skeleton, first.mounts, first.floor_y_m)
+        else:
+            self.solver = make_solver(first.cfg.solver, SkeletonBatch([a.skeleton for a in m]),
+                                      stack_mounts([a.mounts for a in m]), np.array([a.floor_y_m for a in m]))
+        self.solver.reset(len(m))
 
     def index(self, avatar: Avatar) -> int:
         return self.members.index(avatar)
@@ -189,7 +214,7 @@ class Scene:
             g = self.groups[a.group_key] = SolveGroup(a.group_key, a)
         else:
             g.members.append(a)
-            g.solver.reset(len(g.members))
+            g.rebuild()
         self._apply_contexts(g)
 
     def _leave(self, a: Avatar) -> None:
@@ -198,7 +223,7 @@ class Scene:
         if not g.members:
             del self.groups[a.group_key]
         else:
-            g.solver.reset(len(g.members))
+            g.rebuild()
             self._apply_contexts(g)
 
     @staticmethod

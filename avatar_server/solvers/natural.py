@@ -16,6 +16,7 @@ from ..calibration import Mount, segment_frames
 from ..sensors import Role, SensorFrames
 from ..skeleton import Skeleton
 from .arms import ArmGeometry
+from .batch import SkeletonBatch
 from .fingers import BothHands, HandGeometry, solve_both_hands
 from .inputs import HeldSamples, hold_invalid
 from .legs import LegGeometry
@@ -44,11 +45,17 @@ def kneel_style_from_context(context: dict) -> int:
 
 @dataclass
 class NaturalSolver:
-    """The natural driver for one skeleton, with per-avatar leg state; same API as PaperSolver."""
+    """The natural driver, with per-avatar leg state; same API as PaperSolver.
 
-    skeleton: Skeleton
+    For one skeleton, any number of avatars per tick. Given a
+    :class:`~avatar_server.solvers.batch.SkeletonBatch` of B skeletons, mounts with one
+    row per avatar (:func:`~avatar_server.calibration.stack_mounts`) and floor heights
+    (B,), it solves exactly those B avatars of different bodies in one call per tick.
+    """
+
+    skeleton: Skeleton | SkeletonBatch
     mounts: dict[Role, Mount]
-    floor_y_m: float = 0.0
+    floor_y_m: float | np.ndarray = 0.0
     spine_params: NaturalSpineParams = field(default_factory=NaturalSpineParams)
     arm_params: NaturalArmParams = field(default_factory=NaturalArmParams)
     leg_params: NaturalLegParams = field(default_factory=NaturalLegParams)
@@ -108,17 +115,29 @@ class NaturalSolver:
         return pose
 
     def solve(self, frames: SensorFrames) -> Pose:
-        """One tick for B avatars (frames' leading axis)."""
+        """One tick for B avatars (frames' leading axis; a skeleton batch's B)."""
+        b = len(frames)
+        if isinstance(self.skeleton, SkeletonBatch) and b != len(self.skeleton):
+            raise ValueError(f"this solver's skeleton batch has {len(self.skeleton)} avatars; got {b} frames")
         merged = self._held.update(frames)
         seg_rot, seg_pos = segment_frames(merged, self.mounts)
-        pose = self._new_pose(len(frames))
-        sol, posture, style = self.legs.solve(seg_rot[:, Role.PELVIS], seg_pos[:, Role.PELVIS], self.floor_y_m,
-                                              merged.t_s, self._context_for(len(frames)))
-        return self._finish(pose, merged, seg_rot, seg_pos, sol, posture, style)
+        floor = np.asarray(self.floor_y_m, dtype=float)
+        if floor.ndim:
+            # per-avatar floors: solve every avatar over a floor at 0, then put it back on its own
+            seg_pos[..., 1] -= floor[:, None]
+        pose = self._new_pose(b)
+        sol, posture, style = self.legs.solve(seg_rot[:, Role.PELVIS], seg_pos[:, Role.PELVIS],
+                                              0.0 if floor.ndim else float(floor), merged.t_s, self._context_for(b))
+        pose = self._finish(pose, merged, seg_rot, seg_pos, sol, posture, style)
+        if floor.ndim:
+            pose.root_pos_m[:, 1] += floor
+        return pose
 
     def solve_sequence(self, frames: SensorFrames, context: np.ndarray | None = None) -> Pose:
         """F consecutive frames of one avatar from a fresh state; context (F,) kneel style per
-        frame (NO_CONTEXT = none)."""
+        frame (NO_CONTEXT = none). One skeleton only."""
+        if isinstance(self.skeleton, SkeletonBatch):
+            raise ValueError("solve_sequence solves one avatar's frames: give the solver one skeleton")
         self.reset(1)
         frames = hold_invalid(frames)
         seg_rot, seg_pos = segment_frames(frames, self.mounts)
