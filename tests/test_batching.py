@@ -72,11 +72,13 @@ def test_avatars_of_different_bodies_batched_equal_each_alone():
     ctx = {3: {"weapon_drawn": True}}
     solver = NaturalSolver(SkeletonBatch([a[1] for a in avatars]), stack_mounts([a[2] for a in avatars]),
                            np.array([a[3] for a in avatars]))
-    ticks = [_stack([tr.take(a[0], [s + i]) for a, s in zip(avatars, starts, strict=True)]) for i in range(n)]
+    # the short recordings loop (time steps back at the wrap: both solvers see the same)
+    rows = [[(s + i) % len(a[0].t_s) for i in range(n)] for a, s in zip(avatars, starts, strict=True)]
+    ticks = [_stack([tr.take(a[0], [r[i]]) for a, r in zip(avatars, rows, strict=True)]) for i in range(n)]
     batched = tr.run(solver, ticks, ctx)
     assert set(batched["posture"].ravel()) >= {0, 2}
     for k, (frames, skel, mounts, floor) in enumerate(avatars):
-        alone = tr.run(NaturalSolver(skel, mounts, floor), [tr.take(frames, [starts[k] + i]) for i in range(n)],
+        alone = tr.run(NaturalSolver(skel, mounts, floor), [tr.take(frames, [r]) for r in rows[k]],
                        {0: ctx[k]} if k in ctx else None)
         for key in alone:
             assert np.abs(batched[key][:, k].astype(float) - alone[key][:, 0].astype(float)).max() <= TOL, (k, key)
