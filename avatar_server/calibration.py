@@ -81,7 +81,8 @@ def typical_mounts() -> dict[Role, Mount]:
 
 
 def segment_frames(frames: SensorFrames, mounts: dict[Role, Mount]) -> tuple[np.ndarray, np.ndarray]:
-    """World segment frames from sensor frames.
+    """World segment frames from sensor frames; mounts one per role, or one per role and
+    avatar (:func:`stack_mounts`, for a batch of F avatars).
 
     Returns (world_from_segment rotations (F, 4, 3, 3), segment joint positions (F, 4, 3) m),
     indexed by :class:`Role`.
@@ -89,7 +90,10 @@ def segment_frames(frames: SensorFrames, mounts: dict[Role, Mount]) -> tuple[np.
     r_ws = _rotations(frames.orientation_wxyz)  # (F, 4, 3, 3)
     r_sg, p_sg = _mount_arrays(mounts)
     rot = r_ws @ r_sg
-    pos = frames.position_m + np.einsum("frij,rj->fri", r_ws, p_sg)
+    if p_sg.ndim == 2:
+        pos = frames.position_m + np.einsum("frij,rj->fri", r_ws, p_sg)
+    else:  # one mount set per avatar (stack_mounts)
+        pos = frames.position_m + np.einsum("frij,frj->fri", r_ws, p_sg)
     return rot, pos
 
 
@@ -125,16 +129,19 @@ def _rotations(q: np.ndarray) -> np.ndarray:
 
 def _mount_arrays(mounts: dict[Role, Mount]) -> tuple[np.ndarray, np.ndarray]:
     """sensor_from_segment rotations (4, 3, 3) and segment positions in the sensors (4, 3)
-    of the mounts, by role; kept for the mounts last asked for (a solver asks with the same
-    Mount objects every tick; a Mount's arrays are not changed in place)."""
+    of the mounts, by role ((B, 4, 3, 3) and (B, 4, 3) for stacked mounts); kept for the
+    mounts last asked for (a solver asks with the same Mount objects every tick; a Mount's
+    arrays are not changed in place)."""
     ms = tuple(mounts[r] for r in Role)
     key = tuple(map(id, ms))
     hit = _MOUNT_CACHE.get(key)
     if hit is None or any(a is not b for a, b in zip(hit[0], ms, strict=True)):
         if len(_MOUNT_CACHE) >= 32:
             _MOUNT_CACHE.clear()
-        hit = (ms, _rotations(np.array([m.sensor_from_segment_wxyz for m in ms])),
-               np.array([m.segment_in_sensor_m for m in ms], dtype=float))
+        # (4, ...) by role; with one mount set per avatar (B, 4, ...), avatars first
+        axis = np.ndim(ms[0].sensor_from_segment_wxyz) - 1
+        hit = (ms, _rotations(np.stack([m.sensor_from_segment_wxyz for m in ms], axis=axis)),
+               np.stack([np.asarray(m.segment_in_sensor_m, dtype=float) for m in ms], axis=axis))
         _MOUNT_CACHE[key] = hit  # holds the mounts: their ids stay theirs while cached
     return hit[1], hit[2]
 

@@ -119,6 +119,40 @@ def test_avatars_with_one_source_and_body_share_a_batch_and_solve_as_if_alone(wa
     assert scene.snapshot() == []  # no fresh input, no tick
 
 
+def test_virtual_actors_of_different_bodies_share_one_natural_batch_and_solve_as_if_alone(walk):
+    """Natural avatars replaying recordings of different bodies (and floors) are one batch
+    (a skeleton batch); each avatar's pose is what its own solver gives it."""
+    from avatar_server.solvers.batch import SkeletonBatch
+
+    scene = _scene_with(walk, ["a"], solver="natural")
+    sit = load_source(SourceConfig("recording", SIT))
+    scene.add(AvatarConfig("c", SourceConfig("recording", SIT), "natural"), sit)
+    assert [len(g.members) for g in scene.groups.values()] == [2]
+    g = scene.group_of(scene.by_name("a"))
+    assert isinstance(g.solver.skeleton, SkeletonBatch)
+    alone = {n: make_solver("natural", scene.by_name(n).skeleton, scene.by_name(n).mounts, scene.by_name(n).floor_y_m)
+             for n in "ac"}
+    cursors = {"a": ReplayCursor(walk, 0.0), "c": ReplayCursor(sit, 0.0)}
+    solved_ticks = 0
+    for t in np.arange(0.0, 0.6, 1 / 60):
+        for n, cur in cursors.items():
+            scene.ingest(scene.by_name(n).id, cur.take_due(t)[0])
+        inputs = scene.snapshot()
+        if not inputs:
+            continue
+        solved = {s.avatar.name: s for s in Scene.solve(inputs)}
+        solved_ticks += 1
+        for n in "ac":
+            lat = scene.by_name(n).latest
+            ref = alone[n].solve(SensorFrames(np.array([lat.newest_t_s]), lat.position_m[None],
+                                              lat.orientation_wxyz[None], lat.valid[None], lat.grip[None]))
+            np.testing.assert_allclose(solved[n].pose.local_rot, ref.local_rot, atol=1e-9)
+            np.testing.assert_allclose(solved[n].pose.root_pos_m, ref.root_pos_m, atol=1e-9)
+    assert solved_ticks > 20
+    scene.remove(scene.by_name("c").id)  # one body left: a plain skeleton again
+    assert not isinstance(scene.group_of(scene.by_name("a")).solver.skeleton, SkeletonBatch)
+
+
 def test_ids_are_stable_by_name_and_membership_changes_regroup(walk):
     scene = _scene_with(walk, ["a", "b"])
     ida = scene.by_name("a").id

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from avatar_server.calibration import _rotations
 from avatar_server.sensors import SensorFrames
-from avatar_server.solvers.inputs import HeldSamples, _merge_valid, hold_invalid
+from avatar_server.solvers.inputs import HeldSamples
 from avatar_server.transforms import matrix_from_quat
 
 
@@ -15,24 +16,39 @@ def frames(rng: np.random.Generator, b: int) -> SensorFrames:
                         rng.random((b, 4)) > 0.2, rng.uniform(0, 1, (b, 2)))
 
 
-def test_held_samples_skip_hold_invalid_only_when_it_would_change_nothing():
-    """A tick after the first takes the merge alone unless a merged quaternion is (near)
-    zero; both ways it equals hold_invalid of the merge."""
+def test_held_samples_hold_each_avatars_own_last_good_sample():
+    """A bad sample (flagged invalid, NaN, or a zero quaternion flagged valid) of one avatar
+    takes that avatar's own last good sample of the sensor, never a neighbour's; NaN grips
+    keep the last grip."""
     rng = np.random.default_rng(1)
     first = frames(rng, 5)
     first.valid[:] = True
-    for zero in (False, True):
-        held = HeldSamples()
-        held.update(first)
-        nxt = frames(rng, 5)
-        nxt.grip[1, 0] = np.nan
-        if zero:
-            nxt.orientation_wxyz[2, 1] = 1e-9
-            nxt.valid[2, 1] = True
-        want = hold_invalid(_merge_valid(nxt, held.last))
-        got = held.update(nxt)
-        for name in ("position_m", "orientation_wxyz", "valid", "grip"):
-            np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    held = HeldSamples()
+    held.update(first)
+    nxt = frames(rng, 5)
+    nxt.valid[:] = True
+    nxt.valid[0, 3] = False
+    nxt.position_m[1, 2, 0] = np.nan
+    nxt.orientation_wxyz[2, 1] = 1e-9
+    nxt.grip[4, 0] = np.nan
+    got = held.update(nxt)
+    bad = [(0, 3), (1, 2), (2, 1)]
+    for b in range(5):
+        for r in range(4):
+            src = first if (b, r) in bad else nxt
+            np.testing.assert_array_equal(got.position_m[b, r], src.position_m[b, r])
+            np.testing.assert_array_equal(got.orientation_wxyz[b, r], src.orientation_wxyz[b, r])
+            assert got.valid[b, r] == ((b, r) not in bad)
+    assert got.grip[4, 0] == first.grip[4, 0] and got.grip[3, 0] == nxt.grip[3, 0]
+
+
+def test_held_samples_need_one_good_sample_of_every_sensor_first():
+    rng = np.random.default_rng(3)
+    f = frames(rng, 3)
+    f.valid[:] = True
+    f.valid[2, 1] = False
+    with pytest.raises(ValueError, match="avatar 2 .* pelvis sensor has no valid sample yet"):
+        HeldSamples().update(f)
 
 
 def test_segment_rotations_are_matrix_from_quat_bit_for_bit_and_c_ordered():

@@ -117,6 +117,17 @@ VIRTUAL_SOURCES = ("recording", "bvh")
 hardware, so they can share a batch whose every member must be ready to solve."""
 
 
+def _same_body(a: Avatar, b: Avatar) -> bool:
+    """Whether two avatars have equal skeletons, mounts and floors (one skeleton serves both)."""
+    if a.floor_y_m != b.floor_y_m or a.skeleton.names != b.skeleton.names:
+        return False
+    if not np.array_equal(a.skeleton.offsets_m, b.skeleton.offsets_m):
+        return False
+    return all(np.array_equal(a.mounts[r].segment_in_sensor_m, b.mounts[r].segment_in_sensor_m)
+               and np.array_equal(a.mounts[r].sensor_from_segment_wxyz, b.mounts[r].sensor_from_segment_wxyz)
+               for r in Role)
+
+
 class SolveGroup:
     """Avatars solved together in one batch by one solver: the same skeleton and mounts,
     or, for a body-batching solver, any bodies (a skeleton batch, one row per member)."""
@@ -130,9 +141,7 @@ class SolveGroup:
         """A fresh solver for the members as they are now (after a join, leave or calibration)."""
         m = self.members
         first = m[0]
-        same = all(a.skeleton is first.skeleton and a.mounts is first.mounts and a.floor_y_m == first.floor_y_m
-                   for a in m[1:])
-        if same:
+        if all(_same_body(a, first) for a in m[1:]):
             self.solver = make_solver(first.cfg.solver, first.skeleton, first.mounts, first.floor_y_m)
         else:
             self.solver = make_solver(first.cfg.solver, SkeletonBatch([a.skeleton for a in m]),

@@ -44,15 +44,16 @@ class HandGeometry:
 
     @cached_property
     def axes(self) -> np.ndarray:
-        """(N, 3) flexion axis of each finger joint, in its own (rest-aligned) frame."""
+        """(N, 3) flexion axis of each finger joint, in its own (rest-aligned) frame; (B, N, 3)
+        on a :class:`~avatar_server.solvers.batch.SkeletonBatch`."""
         skel = self.skeleton
         palm = np.array([-1.0, 0.0, 0.0]) if self.side == "l" else np.array([1.0, 0.0, 0.0])
         axes = []
         for j in self.joints:
             children = np.flatnonzero(skel.parents == j)
-            bone = skel.offsets_m[children[0]] if len(children) else skel.offsets_m[j]
+            bone = skel.offsets_m[..., children[0] if len(children) else j, :]
             axes.append(normalize(np.cross(bone, palm)))
-        return np.array(axes)
+        return np.stack(axes, axis=-2)
 
     @cached_property
     def relaxed_rad(self) -> np.ndarray:
@@ -69,9 +70,9 @@ class HandGeometry:
 
 
 def _curl(axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """[k]x and [k]x^2 (N, 3, 3) of unit axes k (N, 3): Rodrigues' rotation by t about k is
+    """[k]x and [k]x^2 (..., N, 3, 3) of unit axes k (..., N, 3): Rodrigues' rotation by t about k is
     I + sin(t) [k]x + (1 - cos(t)) [k]x^2."""
-    k = np.swapaxes(np.cross(axes[:, None, :], _EYE3), -1, -2)  # column j: axis x e_j
+    k = np.swapaxes(np.cross(axes[..., None, :], _EYE3), -1, -2)  # column j: axis x e_j
     return k, k @ k
 
 
@@ -103,7 +104,7 @@ class BothHands:
 
     @cached_property
     def axes(self) -> np.ndarray:
-        return np.concatenate([h.axes for h in self.hands])
+        return np.concatenate([h.axes for h in self.hands], axis=-2)
 
     @cached_property
     def relaxed_rad(self) -> np.ndarray:

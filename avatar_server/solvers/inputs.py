@@ -33,13 +33,12 @@ def hold_invalid(frames: SensorFrames) -> SensorFrames:
     return SensorFrames(frames.t_s, pos, ori, good, np.nan_to_num(frames.grip))
 
 
-def _merge_valid(new: SensorFrames, last: SensorFrames) -> SensorFrames:
-    """Per sensor: the new sample where it is good, else the last good one."""
-    good = new.valid & np.all(np.isfinite(new.position_m), axis=-1) & np.all(np.isfinite(new.orientation_wxyz), axis=-1)
-    pos = np.where(good[..., None], new.position_m, last.position_m)
-    ori = np.where(good[..., None], new.orientation_wxyz, last.orientation_wxyz)
-    grip = np.where(np.isfinite(new.grip), new.grip, last.grip)
-    return SensorFrames(new.t_s, pos, ori, np.ones_like(new.valid), grip)
+def _good(frames: SensorFrames) -> np.ndarray:
+    """(..., 4) samples flagged valid, finite, and with a usable (not near zero) quaternion."""
+    ori = frames.orientation_wxyz
+    good = frames.valid & np.all(np.isfinite(frames.position_m), axis=-1) & np.all(np.isfinite(ori), axis=-1)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return good & (np.sqrt(np.add.reduce(ori * ori, axis=-1)) > 1e-6)
 
 
 @dataclass
@@ -52,15 +51,25 @@ class HeldSamples:
         self.last = None
 
     def update(self, frames: SensorFrames) -> SensorFrames:
-        """This tick's frames with every bad sample replaced by that sensor's last good one."""
-        if self.last is not None and len(self.last) == len(frames):
-            frames = _merge_valid(frames, self.last)
-            # merged samples are finite (the last ones were held): what hold_invalid would
-            # still replace is a (near) zero quaternion; without one it changes nothing
-            ori = frames.orientation_wxyz
-            good = np.sqrt(np.add.reduce(ori * ori, axis=-1)) > 1e-6
+        """This tick's frames (B avatars) with every bad sample (flagged invalid, not finite,
+        or a zero quaternion) replaced by the last good one of the same avatar's same
+        sensor; ``valid`` of the result says which samples were this tick's own. Raises
+        ValueError when a sensor has had no good sample yet (a live source waits for one
+        good sample of every sensor before its first solve)."""
+        good = _good(frames)
+        last = self.last
+        if last is None or len(last) != len(frames):
+            if not good.all():
+                b, r = np.argwhere(~good)[0]
+                raise ValueError(f"avatar {b} of the batch: the {Role(int(r)).label} sensor has no valid sample yet")
+            pos, ori = frames.position_m, frames.orientation_wxyz
+            grip = np.nan_to_num(frames.grip)
+        else:
             if good.all():
-                self.last = SensorFrames(frames.t_s, frames.position_m, ori, good, frames.grip)
-                return self.last
-        self.last = hold_invalid(frames)
+                pos, ori = frames.position_m, frames.orientation_wxyz
+            else:
+                pos = np.where(good[..., None], frames.position_m, last.position_m)
+                ori = np.where(good[..., None], frames.orientation_wxyz, last.orientation_wxyz)
+            grip = np.where(np.isfinite(frames.grip), frames.grip, last.grip)
+        self.last = SensorFrames(frames.t_s, pos, ori, good, grip)
         return self.last
