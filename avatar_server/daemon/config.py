@@ -203,8 +203,8 @@ class Config:
 
 def default_config() -> Config:
     """The scene ``serve`` runs with no config: every bundled recording as a looping
-    avatar, plus a second walker half a loop behind the first (it shares its skeleton,
-    so the two are solved in one batch)."""
+    avatar, plus a second walker half a loop behind the first (with the natural solver
+    all of them, of three bodies, are solved in one batch)."""
     from ..offline import DEFAULT_RECORDING, bundled_recordings_dir
 
     folder = bundled_recordings_dir()
