@@ -38,6 +38,8 @@ PATHS = {
     "per-avatar quantize": {"WALK_MIN_AVATARS": 1000},
     "walk, scalar snaps": {"WALK_MIN_AVATARS": 1, "SCALAR_SNAPS": 1000},
     "walk, array snaps": {"WALK_MIN_AVATARS": 1, "SCALAR_SNAPS": 0},
+    "sections one by one": {"WALK_MIN_AVATARS": 1, "SECTIONS_MIN_AVATARS": 1000},
+    "sections on arrays": {"SECTIONS_MIN_AVATARS": 1},
 }
 
 
@@ -262,3 +264,31 @@ def test_the_daemon_encodes_a_tick_in_one_call_as_the_original_did_avatar_by_ava
                                                                   tuple(s.sensor_valid.tolist()), ages))
             _same(want, sec)
     assert tick_enc.streams[7].error_bound_m == refs[7].error_bound_m
+
+
+def test_section_headers_on_arrays_are_msgpacks_bytes():
+    """sections.py against msgpack itself: every int form's edges, every bin length form."""
+    import msgpack
+
+    from avatar_server.wire.sections import HEADER_WIDTH, place_headers, section_headers
+    rng = np.random.default_rng(7)
+    edges = [0, -32, 128, 256, 2**16, 2**32, 2**53, -2**7, -2**15, -2**31, -2**53]
+    ints = np.array(sorted({e + k for e in edges for k in (-1, 0, 1)}), dtype=np.int64)
+    n = 3 * len(ints)
+    table = np.stack([np.abs(rng.permutation(np.tile(ints, 3))) for _ in range(2)]
+                     + [rng.permutation(np.tile(ints, 3)) for _ in range(4)], axis=1)
+    back, flags = rng.integers(0, 128, n), rng.integers(0, 128, n)
+    t_s, ages = rng.normal(size=n) * 1e4, rng.integers(0, 256, (n, 4)).astype(np.uint8)
+    blob_len = rng.choice([1, 255, 256, 479, 65535, 65536], n)
+    blobs = [rng.integers(0, 256, int(x)).astype(np.uint8) for x in blob_len]
+    start = np.cumsum(blob_len + HEADER_WIDTH) - blob_len
+    buf = np.zeros(int(start[-1] + blob_len[-1]), dtype=np.uint8)
+    for s, b in zip(start, blobs, strict=True):
+        buf[s:s + len(b)] = b
+    first = place_headers(buf, start, *section_headers(table, back, t_s, flags, ages, blob_len))
+    data, pack = buf.tobytes(), msgpack.Packer(use_bin_type=True).pack
+    for i in range(n):
+        a, f, su, r0, r1, r2 = table[i].tolist()
+        want = pack([a, f, int(back[i]), float(t_s[i]), su, int(flags[i]), ages[i].tobytes(), [r0, r1, r2],
+                     blobs[i].tobytes()])
+        assert data[first[i]:start[i] + blob_len[i]] == want

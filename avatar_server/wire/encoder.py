@@ -24,7 +24,8 @@ import numpy as np
 from ..transforms import quat_from_matrix
 from .codec import ABSOLUTE_CODE, _ages, _flags, pack_section
 from .messages import AGE_UNKNOWN_MS, N_SENSORS, AvatarFrame
-from .quantize import INV_SQRT2, QMUL_INDEX, QMUL_SIGN, Quantization, pack_rows, snap, snap_columns
+from .quantize import INV_SQRT2, QMUL_INDEX, QMUL_SIGN, Quantization, pack_row_words, snap, snap_columns
+from .sections import HEADER_WIDTH, place_headers, section_headers
 
 DEFAULT_MAX_ERROR_M = 1e-3
 """The encoder's bound on every decoded joint's world position error (1 mm)."""
@@ -35,6 +36,12 @@ DEFAULT_HISTORY = 32
 WALK_MIN_AVATARS = 14
 """From this many avatars in one call the lattice walk runs on arrays, one tree level at a time;
 below it one avatar at a time in plain floats (the packing is on arrays either way)."""
+
+SECTIONS_MIN_AVATARS = 24
+"""From this many avatars in one call the section headers are written on arrays
+(:mod:`.sections`) into one buffer of the tick; below it one msgpack call per section."""
+
+_GAP_WORDS = (HEADER_WIDTH + 7) // 8  # room for a section header before each blob in a tick's buffer
 
 _MASK_CHUNK = 60  # delta mask bits per packed field
 _NO_FRAME = np.iinfo(np.int64).min  # an empty history slot
@@ -190,12 +197,18 @@ class _Layout:
     def key_blobs(self, vals: np.ndarray) -> tuple[bytes, int]:
         """Keyframe blobs (SPEC 6.2) of point values (J, B), wire order: (buffer, stride); avatar i's
         blob is ``buffer[i * stride:i * stride + key_bytes]``."""
+        words = self.key_words(vals)
+        return words.T.astype(">u8").tobytes(), 8 * words.shape[0]
+
+    def key_words(self, vals: np.ndarray) -> np.ndarray:
+        """Keyframe blobs of point values (J, B), wire order, as (words, B) native uint64, each
+        word to be written big-endian."""
         v = np.concatenate([vals, np.zeros((1, vals.shape[1]), dtype=np.int64)]).astype(np.uint64)
         parts = (v[self.key_field] >> self.key_right[:, :, None]) << self.key_left[:, :, None]  # (words, slots, B)
         words = parts[:, 0]
         for k in range(1, parts.shape[1]):
             words = words | parts[:, k]
-        return words.T.astype(">u8").tobytes(), 8 * words.shape[0]
+        return words
 
     def value(self, p) -> int:
         """A lattice point (k, v0, v1, v2) as one int: k << 3b | (v0 + V) << 2b | (v1 + V) << b | (v2 + V),
@@ -523,10 +536,55 @@ class BatchEncoder:
         self._hist_head[at] = np.column_stack([t_sensor, solve_us, flags])
         self._hist_ages[at] = ages
         # blobs: the keyframes, then the deltas of the avatars that have a previous frame
+        if nb >= SECTIONS_MIN_AVATARS:
+            return self._array_sections(ids, streams, frames, t_sensor, solve_us, flags, ages, root_i,
+                                        d, root_i[d] - base_root, vals, base)
         keys = self._lay.key_blobs(vals)
-        deltas = self._delta_blobs(base, vals[:, d])
+        words, first, length = self._delta_blobs(base, vals[:, d])
+        deltas = (words.astype(">u8").tobytes(), first << 3, length)
         return self._sections(ids, streams, frames, t_sensor, solve_us, flags, ages, root_i,
                               d, root_i[d] - base_root, keys, deltas)
+
+    def _array_sections(self, ids, streams, frames, t_sensor, solve_us, flags, ages, root_i, d, droot, vals,
+                        base) -> list[Section]:
+        """The sections of one call (B >= SECTIONS_MIN_AVATARS): every keyframe and delta written
+        into one buffer, each blob after room for its header (:mod:`.sections`); one slice each.
+
+        vals: (J, B) new point values, base: (J, D) the deltas' base values (wire order); d: (D,)
+        the avatars with a delta; droot: (D, 3) their root differences.
+        """
+        nb, nd, gap = len(ids), len(d), _GAP_WORDS
+        key_words = self._lay.key_words(vals)  # (words, B)
+        slot = gap + key_words.shape[0]  # words per keyframe
+        delta_words, delta_first, delta_len = self._delta_blobs(base, vals[:, d], gap)
+        buf = np.empty(8 * (nb * slot + len(delta_words)), dtype=np.uint8)
+        words = buf.view(">u8")
+        words[:nb * slot].reshape(nb, slot)[:, gap:] = key_words.T
+        words[nb * slot:] = delta_words
+        # the headers: B keyframes, then D deltas
+        every = np.concatenate([np.arange(nb), d])
+        ints = np.empty((nb + nd, 6), dtype=np.int64)
+        ints[:, 0] = np.array(ids, dtype=np.int64)[every]
+        ints[:, 1] = frames[every]
+        ints[:, 2] = solve_us[every]
+        ints[:nb, 3:] = root_i
+        ints[nb:, 3:] = droot
+        back = np.zeros(nb + nd, dtype=np.int64)
+        back[nb:] = 1
+        blob_len = np.concatenate([np.full(nb, self._lay.key_bytes, dtype=np.int64), delta_len])
+        blob_start = np.concatenate([np.arange(gap, nb * slot, slot), delta_first + nb * slot]) << 3
+        h, keep = section_headers(ints, back, t_sensor[every], flags[every], ages[every], blob_len)
+        first = place_headers(buf, blob_start, h, keep)
+        end = blob_start + blob_len
+        size = end - first
+        small = size[nb:] < size[:nb][d]  # a delta only when smaller than its keyframe
+        data = buf.tobytes()
+        first_l, end_l = first.tolist(), end.tolist()
+        keys = [data[a:z] for a, z in zip(first_l[:nb], end_l[:nb], strict=True)]
+        deltas: list[bytes | None] = [None] * nb
+        for i, a, z in zip(d[small].tolist(), first[nb:][small].tolist(), end[nb:][small].tolist(), strict=True):
+            deltas[i] = data[a:z]
+        return list(map(Section, ids, frames.tolist(), keys, deltas, streams))
 
     def _sections(self, ids, streams, frames, t_sensor, solve_us, flags, ages, root_i, d, droot, keys, deltas):
         pack = self._pack
@@ -709,9 +767,9 @@ class BatchEncoder:
             self._quats[:, :, row] = q
         self._lists.clear()
 
-    def _delta_blobs(self, base: np.ndarray, new: np.ndarray):
+    def _delta_blobs(self, base: np.ndarray, new: np.ndarray, lead_words: int = 0):
         """Delta blobs (SPEC 6.3) from point values ``base`` to ``new`` (J, D), wire order, packed
-        together: (buffer, start, length) as :func:`pack_rows` gives them."""
+        together: (words, first_word, length) as :func:`pack_row_words` gives them."""
         n, nd = self.n_joints, base.shape[1]
         nc, kw, b = len(self._mask_width), self._lay.key_width, self._lay.bits
         values = np.empty((nd, nc + n), dtype=np.int64)
@@ -729,7 +787,7 @@ class BatchEncoder:
         widths[:, :nc] = self._mask_width
         values[:, nc:] = np.where(absolute, (ABSOLUTE_CODE << kw) | new, diff).T
         widths[:, nc:] = np.where(changed, np.where(absolute, 4 + kw, 4 + 3 * w), 0).T
-        return pack_rows(values, widths)
+        return pack_row_words(values, widths, lead_words)
 
     def _delta_between(self, row: int, aid: int, base_frame: int, frame: int) -> bytes | None:
         h = self._history_len
@@ -747,10 +805,10 @@ class BatchEncoder:
         droot = (self._hist_root[row, sf] - self._hist_root[row, sb]).tolist()
         if not remembered():
             return None
-        buf, start, length = self._delta_blobs(base[:, None], new[:, None])
+        words, _, length = self._delta_blobs(base[:, None], new[:, None])
         t_sensor, solve_us, flags = head
         return pack_section(aid, frame, frame - base_frame, t_sensor, int(solve_us), int(flags), ages, tuple(droot),
-                            buf[start[0]:start[0] + length[0]])
+                            words.astype(">u8").tobytes()[:length[0]])
 
 
 class StreamEncoder:

@@ -310,11 +310,19 @@ def pack_rows(values: np.ndarray, widths: np.ndarray) -> tuple[bytes, np.ndarray
     Returns (buffer, start, length): row i's bytes are ``buffer[start[i]:start[i] + length[i]]``,
     what :class:`BitWriter` gives for that row.
     """
+    words, first_word, length = pack_row_words(values, widths)
+    return words.astype(">u8").tobytes(), first_word << 3, length
+
+
+def pack_row_words(values: np.ndarray, widths: np.ndarray, lead_words: int = 0
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`pack_rows` as 64-bit words (native uint64, each to be written big-endian), every row
+    starting on a word after ``lead_words`` free (zero) words: (words, first_word, length bytes)."""
     widths = np.asarray(widths, dtype=np.int64)
     n_bits = widths.sum(axis=1)
     length = (n_bits + 7) >> 3
-    words = (length + 7) >> 3
-    first_word = np.cumsum(words) - words
+    words = ((length + 7) >> 3) + lead_words
+    first_word = np.cumsum(words) - words + lead_words
     offset = np.cumsum(widths, axis=1) - widths + (first_word << 6)[:, None]
     used = widths > 0
     w = widths[used]
@@ -330,4 +338,4 @@ def pack_rows(values: np.ndarray, widths: np.ndarray) -> tuple[bytes, np.ndarray
         starts = np.flatnonzero(np.diff(word, prepend=-1))
         out[word[starts]] = np.bitwise_or.reduceat(head, starts)
         out[word[spill] + 1] |= v[spill] << (128 - end[spill]).astype(np.uint64)
-    return out.astype(">u8").tobytes(), first_word << 3, length
+    return out, first_word, length
