@@ -37,7 +37,7 @@ WALK_MIN_AVATARS = 14
 """From this many avatars in one call the lattice walk runs on arrays, one tree level at a time;
 below it one avatar at a time in plain floats (the packing is on arrays either way)."""
 
-SECTIONS_MIN_AVATARS = 24
+SECTIONS_MIN_AVATARS = 32
 """From this many avatars in one call the section headers are written on arrays
 (:mod:`.sections`) into one buffer of the tick; below it one msgpack call per section."""
 
@@ -772,9 +772,13 @@ class BatchEncoder:
         together: (words, first_word, length) as :func:`pack_row_words` gives them."""
         n, nd = self.n_joints, base.shape[1]
         nc, kw, b = len(self._mask_width), self._lay.key_width, self._lay.bits
-        values = np.empty((nd, nc + n), dtype=np.int64)
-        widths = np.empty((nd, nc + n), dtype=np.int64)
-        changed = base != new
+        changed = (base != new).T  # (D, J)
+        values = np.zeros((nd, nc + n), dtype=np.int64)
+        widths = np.zeros((nd, nc + n), dtype=np.int64)
+        values[:, :nc] = changed.astype(np.int64) @ self._mask_weight
+        widths[:, :nc] = self._mask_width
+        # the changed joints' fields only (about a third of them in a delta)
+        base, new = base.T[changed], new.T[changed]
         mask = (1 << b) - 1
         dv = [((new >> s) & mask) - ((base >> s) & mask) for s in (2 * b, b, 0)]
         mag = (dv[0] ^ (dv[0] >> 63)) | (dv[1] ^ (dv[1] >> 63)) | (dv[2] ^ (dv[2] >> 63))
@@ -783,10 +787,8 @@ class BatchEncoder:
         w[absolute] = 1
         m = (1 << w) - 1
         diff = ((w - 1) << 3 * w) | ((dv[0] & m) << 2 * w) | ((dv[1] & m) << w) | (dv[2] & m)
-        values[:, :nc] = changed.T.astype(np.int64) @ self._mask_weight
-        widths[:, :nc] = self._mask_width
-        values[:, nc:] = np.where(absolute, (ABSOLUTE_CODE << kw) | new, diff).T
-        widths[:, nc:] = np.where(changed, np.where(absolute, 4 + kw, 4 + 3 * w), 0).T
+        values[:, nc:][changed] = np.where(absolute, (ABSOLUTE_CODE << kw) | new, diff)
+        widths[:, nc:][changed] = np.where(absolute, 4 + kw, 4 + 3 * w)
         return pack_row_words(values, widths, lead_words)
 
     def _delta_between(self, row: int, aid: int, base_frame: int, frame: int) -> bytes | None:

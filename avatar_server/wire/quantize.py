@@ -323,10 +323,11 @@ def pack_row_words(values: np.ndarray, widths: np.ndarray, lead_words: int = 0
     length = (n_bits + 7) >> 3
     words = ((length + 7) >> 3) + lead_words
     first_word = np.cumsum(words) - words + lead_words
-    offset = np.cumsum(widths, axis=1) - widths + (first_word << 6)[:, None]
     used = widths > 0
-    w = widths[used]
-    o = offset[used]
+    w = widths[used]  # the fields row by row
+    # a field's bit offset: the bits before it in all rows, less its row's predecessors', plus the row's start
+    row_shift = (first_word << 6) - (np.cumsum(n_bits) - n_bits)
+    o = np.cumsum(w) - w + np.repeat(row_shift, np.count_nonzero(used, axis=1))
     v = np.asarray(values, dtype=np.int64)[used].astype(np.uint64)
     v &= (np.uint64(1) << w.astype(np.uint64)) - np.uint64(1)
     word = o >> 6
