@@ -37,9 +37,10 @@ WALK_MIN_AVATARS = 14
 """From this many avatars in one call the lattice walk runs on arrays, one tree level at a time;
 below it one avatar at a time in plain floats (the packing is on arrays either way)."""
 
-SECTIONS_MIN_AVATARS = 32
+SECTIONS_MIN_AVATARS = 320
 """From this many avatars in one call the section headers are written on arrays
-(:mod:`.sections`) into one buffer of the tick; below it one msgpack call per section."""
+(:mod:`.sections`) into one buffer of the tick; below it one msgpack call per section (fewer
+instructions up to about 350 avatars: 31.0 vs 32.9 M per tick at B = 100, 156.3 vs 151.2 M at 1000)."""
 
 _GAP_WORDS = (HEADER_WIDTH + 7) // 8  # room for a section header before each blob in a tick's buffer
 
