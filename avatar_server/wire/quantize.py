@@ -310,15 +310,24 @@ def pack_rows(values: np.ndarray, widths: np.ndarray) -> tuple[bytes, np.ndarray
     Returns (buffer, start, length): row i's bytes are ``buffer[start[i]:start[i] + length[i]]``,
     what :class:`BitWriter` gives for that row.
     """
+    words, first_word, length = pack_row_words(values, widths)
+    return words.astype(">u8").tobytes(), first_word << 3, length
+
+
+def pack_row_words(values: np.ndarray, widths: np.ndarray, lead_words: int = 0
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`pack_rows` as 64-bit words (native uint64, each to be written big-endian), every row
+    starting on a word after ``lead_words`` free (zero) words: (words, first_word, length bytes)."""
     widths = np.asarray(widths, dtype=np.int64)
     n_bits = widths.sum(axis=1)
     length = (n_bits + 7) >> 3
-    words = (length + 7) >> 3
-    first_word = np.cumsum(words) - words
-    offset = np.cumsum(widths, axis=1) - widths + (first_word << 6)[:, None]
+    words = ((length + 7) >> 3) + lead_words
+    first_word = np.cumsum(words) - words + lead_words
     used = widths > 0
-    w = widths[used]
-    o = offset[used]
+    w = widths[used]  # the fields row by row
+    # a field's bit offset: the bits before it in all rows, less its row's predecessors', plus the row's start
+    row_shift = (first_word << 6) - (np.cumsum(n_bits) - n_bits)
+    o = np.cumsum(w) - w + np.repeat(row_shift, np.count_nonzero(used, axis=1))
     v = np.asarray(values, dtype=np.int64)[used].astype(np.uint64)
     v &= (np.uint64(1) << w.astype(np.uint64)) - np.uint64(1)
     word = o >> 6
@@ -330,4 +339,4 @@ def pack_rows(values: np.ndarray, widths: np.ndarray) -> tuple[bytes, np.ndarray
         starts = np.flatnonzero(np.diff(word, prepend=-1))
         out[word[starts]] = np.bitwise_or.reduceat(head, starts)
         out[word[spill] + 1] |= v[spill] << (128 - end[spill]).astype(np.uint64)
-    return out.astype(">u8").tobytes(), first_word << 3, length
+    return out, first_word, length
