@@ -109,7 +109,7 @@ def reference_sizes(quats: np.ndarray, roots: np.ndarray) -> tuple[float, float]
 # --- one run -----------------------------------------------------------------------------------
 
 
-def make_config(n_avatars: int, rate_hz: float, solver: str, solve_on: str = "thread") -> Config:
+def make_config(n_avatars: int, rate_hz: float, solver: str, solve_on: str = "loop") -> Config:
     avatars = tuple(AvatarConfig(f"walker{i}", SourceConfig("recording", WALK, seek_s=i * 0.9), solver)
                     for i in range(n_avatars))
     return Config(server=ServerConfig(host="127.0.0.1", port=0), avatars=avatars,
@@ -164,7 +164,7 @@ def main(argv=None) -> int:
     p.add_argument("--rate", type=float, default=120.0, help="tick rate asked for (Hz)")
     p.add_argument("--seconds", type=float, default=8.0, help="measured seconds per client count")
     p.add_argument("--solver", default="natural")
-    p.add_argument("--solve-on", default="thread", choices=("thread", "loop"), help="[tick] solve_on")
+    p.add_argument("--solve-on", default="loop", choices=("thread", "loop"), help="[tick] solve_on")
     args = p.parse_args(argv)
     if max(args.clients) > 500 or args.seconds > 60:
         p.error("bounded: at most 500 clients and 60 s per run")

@@ -137,7 +137,7 @@ STAGES = ("transport", "parse", "to solve", "solve", "publish", "total", "in-fli
 
 
 def bench_latency(seconds: float, solver: str, rate_hz: float, record_hz: float = 120.0,
-                  solve_on: str = "thread") -> dict[str, np.ndarray]:
+                  solve_on: str = "loop") -> dict[str, np.ndarray]:
     """Per solved frame, the stages of :data:`STAGES` in ms (see the module docstring)."""
     import asyncio
     import multiprocessing
@@ -215,7 +215,7 @@ def main() -> None:
     ap.add_argument("--latency-s", type=float, default=10.0, help="seconds of latency per solver (0: skip)")
     ap.add_argument("--solvers", default="paper,natural")
     ap.add_argument("--rate-hz", type=float, default=120.0, help="the daemon's tick rate cap (its default: 120)")
-    ap.add_argument("--solve-on", default="thread", choices=("thread", "loop"),
+    ap.add_argument("--solve-on", default="loop", choices=("thread", "loop"),
                     help="where the daemon solves ([tick] solve_on)")
     ap.add_argument("--record-hz", type=float, default=120.0,
                     help="the emulated FASTRAK's records per second (the device: 120); lower leaves the solver idle "

@@ -245,12 +245,12 @@ def test_healthz_and_metrics_on_the_websocket_port():
     asyncio.run(main())
 
 
-def test_solving_on_the_event_loop_serves_the_same_stream():
-    """[tick] solve_on = "loop": the solve runs on the event loop's thread and clients get
-    every avatar's frames in order."""
+def test_solving_on_a_worker_thread_serves_the_same_stream():
+    """[tick] solve_on = "thread" (the default is "loop"): the solve runs on a worker thread
+    and clients get every avatar's frames in order."""
     async def main():
         cfg = make_config()
-        cfg = replace(cfg, tick=replace(cfg.tick, solve_on="loop"))
+        cfg = replace(cfg, tick=replace(cfg.tick, solve_on="thread"))
         async with running(cfg) as srv:
             async with connect(url(srv), compression=None) as ws:
                 dec = ClientDecoder()
@@ -263,7 +263,7 @@ def test_solving_on_the_event_loop_serves_the_same_stream():
                 assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
                 assert set(frames) == {0, 1}
                 assert all(f == sorted(f) and len(set(f)) == len(f) for f in frames.values())
-                assert srv.loop.cfg.solve_on == "loop"
+                assert srv.loop.cfg.solve_on == "thread"
 
     asyncio.run(main())
 

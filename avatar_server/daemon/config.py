@@ -118,12 +118,13 @@ class AvatarConfig:
 class TickConfig:
     """When the solve loop runs. policy "input": as soon as new samples arrived, at most
     rate_hz; "fixed": at rate_hz on the clock. Missed ticks are skipped, never queued.
-    solve_on "thread": solve and encode on a worker thread (the event loop keeps serving
-    sockets meanwhile); "loop": on the event loop's own thread (no thread hand-offs)."""
+    solve_on "loop": solve and encode on the event loop's own thread (no thread hand-offs;
+    measured faster, benchmarks/serve.py and trackers.py); "thread": on a worker thread (the
+    event loop keeps serving sockets meanwhile, where numpy lets go of the GIL)."""
 
     rate_hz: float = 120.0
     policy: str = "input"
-    solve_on: str = "thread"
+    solve_on: str = "loop"
 
 
 @dataclass(frozen=True)
@@ -366,7 +367,7 @@ def _server(t: _Table, base: Path) -> ServerConfig:
 def _tick(t: _Table) -> TickConfig:
     out = TickConfig(t.number("rate_hz", 120.0, low=0.0, high=1000.0, low_open=True),
                      t.string("policy", "input", TICK_POLICIES),
-                     t.string("solve_on", "thread", SOLVE_ON))
+                     t.string("solve_on", "loop", SOLVE_ON))
     t.done()
     return out
 

@@ -2,10 +2,10 @@
 
 Each tick (docs/config.md, [tick]): copy the newest sample of every sensor
 (:meth:`Scene.snapshot`, on the event loop's thread), solve every group in one batched
-call and encode every avatar's pose once, all avatars in one encoder call (on one worker
-thread, so sockets keep being served while numpy runs; or, with ``solve_on = "loop"``, on
-the loop's own thread, which saves the two thread hand-offs and the contention for the
-GIL between them), then give the :class:`Tick` to the broadcaster. With policy
+call and encode every avatar's pose once, all avatars in one encoder call (on the loop's
+own thread by default; with ``solve_on = "thread"`` on one worker thread, so sockets could
+be served while numpy runs, at the cost of two hand-offs and contention for the GIL), then
+give the :class:`Tick` to the broadcaster. With policy
 "input" a tick starts as soon as new samples arrived, at most ``rate_hz`` times a
 second on average (:mod:`.pacing`); with "fixed" it runs on a ``rate_hz`` clock. A tick
 that cannot start on time because the previous solve overran is skipped, never queued.
@@ -109,6 +109,9 @@ class SolveLoop:
         self._solving = True
         try:
             if self.cfg.solve_on == "loop":
+                # let every other task (clients' reads and sends) run before the loop is busy:
+                # without an await a tick that is always due would never give way to them
+                await asyncio.sleep(0)
                 solved, frames = self._solve_and_encode(inputs)
             else:
                 solved, frames = await asyncio.get_running_loop().run_in_executor(
