@@ -88,8 +88,9 @@ def test_serial_link_starts_the_fastrak_stamps_arrival_and_keeps_raw_records():
             async with running_link(link):
                 await until(lambda: len(out) >= 40, 3.0)
                 t_after = time.monotonic()
-                sent = list(emu.sent)
-        return link, sent, t_after
+        # read after the emulator stopped: it notes a record once its write returned, which
+        # can be after the driver already parsed it
+        return link, list(emu.sent), t_after
 
     link, sent, t_after = asyncio.run(main())
     assert states[:2] == [CONNECTING, STREAMING] and link.stats.failures == 0
