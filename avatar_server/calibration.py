@@ -19,7 +19,6 @@ import numpy as np
 from .sensors import Role, SensorFrames
 from .skeleton import BodyDimensions, Skeleton, build_skeleton
 from .transforms import (
-    EPS,
     matrix_from_quat,
     normalize,
     quat_from_matrix,
@@ -87,7 +86,7 @@ def segment_frames(frames: SensorFrames, mounts: dict[Role, Mount]) -> tuple[np.
     Returns (world_from_segment rotations (F, 4, 3, 3), segment joint positions (F, 4, 3) m),
     indexed by :class:`Role`.
     """
-    r_ws = _rotations(frames.orientation_wxyz)  # (F, 4, 3, 3)
+    r_ws = matrix_from_quat(frames.orientation_wxyz)  # (F, 4, 3, 3)
     r_sg, p_sg = _mount_arrays(mounts)
     rot = r_ws @ r_sg
     if p_sg.ndim == 2:
@@ -95,36 +94,6 @@ def segment_frames(frames: SensorFrames, mounts: dict[Role, Mount]) -> tuple[np.
     else:  # one mount set per avatar (stack_mounts)
         pos = frames.position_m + np.einsum("frij,frj->fri", r_ws, p_sg)
     return rot, pos
-
-
-# matrix_from_quat's entries 1 - 2 (yy + zz), 2 (xy - wz), ... as 1 or 0 plus twice a signed
-# sum of two of the 16 products q_i q_j (row-major (w, x, y, z) x (w, x, y, z)): the same
-# arithmetic in a few whole-array calls (a tick has four sensors per avatar)
-_QM_DIAG = np.eye(3).ravel()
-_QM_LARGE = 1024  # quaternion components (64 avatars' four sensors)
-_QM_A = np.array([10, 6, 7, 6, 5, 11, 7, 11, 5])  # yy xy xz | xy xx yz | xz yz xx
-_QM_B = np.array([15, 3, 2, 3, 15, 1, 2, 1, 10])  # zz wz wy | wz zz wx | wy wx yy
-_QM_SIGN_B = np.array([-1.0, -1.0, 1.0, 1.0, -1.0, -1.0, -1.0, 1.0, -1.0])
-_QM_SIGN_A = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, 1.0, 1.0, 1.0, -1.0])
-
-
-def _rotations(q: np.ndarray) -> np.ndarray:
-    """:func:`~avatar_server.transforms.matrix_from_quat` of (..., 4) quaternions (w, x, y, z)
-    (itself for many: there the gathers cost more than the calls they save)."""
-    q = np.asarray(q, dtype=float)
-    if q.size > _QM_LARGE:
-        return matrix_from_quat(q)
-    n = np.sqrt(np.add.reduce(q * q, axis=-1, keepdims=True))
-    if (n < EPS).any():
-        q = quat_normalize(q)
-    else:
-        q = q / n
-    prod = (q[..., :, None] * q[..., None, :]).reshape(q.shape[:-1] + (16,))
-    # into a C-ordered array: the gathers' results are laid out index-axis first, and the
-    # products downstream (einsum) sum in another order on other layouts
-    flat = np.empty(q.shape[:-1] + (9,))
-    np.add(_QM_DIAG, 2.0 * (prod[..., _QM_A] * _QM_SIGN_A + prod[..., _QM_B] * _QM_SIGN_B), out=flat)
-    return flat.reshape(q.shape[:-1] + (3, 3))
 
 
 def _mount_arrays(mounts: dict[Role, Mount]) -> tuple[np.ndarray, np.ndarray]:
@@ -140,7 +109,7 @@ def _mount_arrays(mounts: dict[Role, Mount]) -> tuple[np.ndarray, np.ndarray]:
             _MOUNT_CACHE.clear()
         # (4, ...) by role; with one mount set per avatar (B, 4, ...), avatars first
         axis = np.ndim(ms[0].sensor_from_segment_wxyz) - 1
-        hit = (ms, _rotations(np.stack([m.sensor_from_segment_wxyz for m in ms], axis=axis)),
+        hit = (ms, matrix_from_quat(np.stack([m.sensor_from_segment_wxyz for m in ms], axis=axis)),
                np.stack([np.asarray(m.segment_in_sensor_m, dtype=float) for m in ms], axis=axis))
         _MOUNT_CACHE[key] = hit  # holds the mounts: their ids stay theirs while cached
     return hit[1], hit[2]

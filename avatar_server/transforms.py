@@ -115,6 +115,14 @@ def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def matrix_from_quat(q: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) from unit quaternions (..., 4) in (w, x, y, z)."""
+    q = np.asarray(q, dtype=float)
+    if q.size <= _QMAT_PRODUCTS_MAX:
+        return _matrix_from_quat_products(q)
+    return _matrix_from_quat_entries(q)
+
+
+def _matrix_from_quat_entries(q: np.ndarray) -> np.ndarray:
+    """:func:`matrix_from_quat` entry by entry: few calls per entry, for many quaternions."""
     q = quat_normalize(q)
     w, x, y, z = np.moveaxis(q, -1, 0)
     xx, yy, zz = x * x, y * y, z * z
@@ -131,6 +139,33 @@ def matrix_from_quat(q: np.ndarray) -> np.ndarray:
     m[..., 2, 1] = 2 * (yz + wx)
     m[..., 2, 2] = 1 - 2 * (xx + yy)
     return m
+
+
+# matrix_from_quat's entries 1 - 2 (yy + zz), 2 (xy - wz), ... as 1 or 0 plus twice a signed
+# sum of two of the 16 products q_i q_j (row-major (w, x, y, z) x (w, x, y, z)): the same
+# arithmetic, bit for bit, in a few whole-array calls (a live tick's few quaternions)
+_QMAT_PRODUCTS_MAX = 1024  # quaternion components (64 avatars' four sensors)
+_QMAT_DIAG = np.eye(3).ravel()
+_QMAT_A = np.array([10, 6, 7, 6, 5, 11, 7, 11, 5])  # yy xy xz | xy xx yz | xz yz xx
+_QMAT_B = np.array([15, 3, 2, 3, 15, 1, 2, 1, 10])  # zz wz wy | wz zz wx | wy wx yy
+_QMAT_SIGN_B = np.array([-1.0, -1.0, 1.0, 1.0, -1.0, -1.0, -1.0, 1.0, -1.0])
+_QMAT_SIGN_A = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, 1.0, 1.0, 1.0, -1.0])
+
+
+def _matrix_from_quat_products(q: np.ndarray) -> np.ndarray:
+    """:func:`matrix_from_quat` from the 16 products at once: few calls in all, for few
+    quaternions (for many the gathers cost more than the calls they save)."""
+    n = np.sqrt(np.add.reduce(q * q, axis=-1, keepdims=True))
+    if (n < EPS).any():
+        q = quat_normalize(q)
+    else:
+        q = q / n
+    prod = (q[..., :, None] * q[..., None, :]).reshape(q.shape[:-1] + (16,))
+    # into a C-ordered array: the gathers' results are laid out index-axis first, and the
+    # products downstream (einsum) sum in another order on other layouts
+    flat = np.empty(q.shape[:-1] + (9,))
+    np.add(_QMAT_DIAG, 2.0 * (prod[..., _QMAT_A] * _QMAT_SIGN_A + prod[..., _QMAT_B] * _QMAT_SIGN_B), out=flat)
+    return flat.reshape(q.shape[:-1] + (3, 3))
 
 
 def quat_from_matrix(m: np.ndarray) -> np.ndarray:

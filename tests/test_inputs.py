@@ -1,14 +1,13 @@
-"""Sensor input hygiene (avatar_server/solvers/inputs.py) and the segment frames' rotations."""
+"""Sensor input hygiene (avatar_server/solvers/inputs.py) and matrix_from_quat's two forms."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from avatar_server.calibration import _rotations
 from avatar_server.sensors import SensorFrames
 from avatar_server.solvers.inputs import HeldSamples
-from avatar_server.transforms import matrix_from_quat
+from avatar_server.transforms import _matrix_from_quat_entries, _matrix_from_quat_products
 
 
 def frames(rng: np.random.Generator, b: int) -> SensorFrames:
@@ -51,9 +50,9 @@ def test_held_samples_need_one_good_sample_of_every_sensor_first():
         HeldSamples().update(f)
 
 
-def test_segment_rotations_are_matrix_from_quat_bit_for_bit_and_c_ordered():
-    for n in (7, 300):  # the gather of few, matrix_from_quat itself for many
+def test_matrix_from_quat_from_products_is_its_entrywise_form_bit_for_bit_and_c_ordered():
+    for n in (7, 300):  # matrix_from_quat takes the products form for few, the entrywise one for many
         q = np.random.default_rng(2).normal(size=(n, 4, 4))
         q[0, 0] = 0.0
-        r = _rotations(q)
-        assert np.array_equal(r, matrix_from_quat(q)) and r.flags.c_contiguous
+        r = _matrix_from_quat_products(q)
+        assert np.array_equal(r, _matrix_from_quat_entries(q)) and r.flags.c_contiguous

@@ -16,8 +16,7 @@ def hold_invalid(frames: SensorFrames) -> SensorFrames:
     sensor never has a good sample."""
     pos = frames.position_m.copy()
     ori = frames.orientation_wxyz.copy()
-    good = frames.valid & np.all(np.isfinite(pos), axis=-1) & np.all(np.isfinite(ori), axis=-1)
-    good &= np.linalg.norm(np.nan_to_num(ori), axis=-1) > 1e-6
+    good = _good(frames)
     n = len(frames)
     for r in Role:
         g = good[:, r]

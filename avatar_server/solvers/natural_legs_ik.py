@@ -283,7 +283,6 @@ def body_frame(root_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return yaw, fwd, left
 
 
-
 def hips_world(geom: LegGeometry, root_rot: np.ndarray, root_pos: np.ndarray) -> np.ndarray:
     """(N, 2, 3) hip joint centres from the pelvis segment frame (a batch's geometry: N = B,
     avatar n with its own skeleton)."""

@@ -80,7 +80,7 @@ class SpineGeometry(SpineJoints):
     def gain(self) -> float:
         """How far the vl5->skullbase chord turns per radian of per-segment bend."""
         beta = 1e-3
-        c0 = self.lever_offsets.sum(axis=0)
+        c0 = self.lever_sum
         c1 = chord(self, np.array([[beta, 0.0, 0.0]]))[0]
         ang = np.arccos(np.clip(np.dot(normalize(c0), normalize(c1)), -1, 1))
         return float(ang / beta)
@@ -163,8 +163,7 @@ def solve_spine_paper(
     rv = np.zeros(target.shape)
     rv[:, 1] = twist / n
     # initial bend: the rotation from the rest chord to the target, spread by the gain
-    c = geom.lever_offsets.sum(axis=0)
-    delta = turn_between(np.broadcast_to(c, target.shape), target)
+    delta = turn_between(np.broadcast_to(geom.lever_sum, target.shape), target)
     rv[:, [0, 2]] += delta[:, [0, 2]] / geom.gain
     for _ in range(SPINE_ITERATIONS):
         c = chord(geom, rv)
