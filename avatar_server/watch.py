@@ -113,11 +113,15 @@ class Watch:
         self.message_bytes = 0
         self.server_errors = 0
 
-    def add(self, frame) -> None:
+    def add(self, frame, wanted: set[int] | None = None) -> None:
+        """Count a frame message; only the ``wanted`` avatars' sections (None: all). Until
+        the server has the subscription a new client gets every avatar."""
         self.messages += 1
         self.message_bytes += frame.nbytes
         sizes = frame.section_bytes()
         for aid, pose in frame.avatars.items():
+            if wanted is not None and aid not in wanted:
+                continue
             aw = self.avatars.get(aid)
             if aw is None:
                 aw = self.avatars[aid] = AvatarWatch(aid, pose.name)
@@ -215,7 +219,7 @@ async def watch(url: str, *, frames: int | None = None, as_json: bool = False, a
                     break
                 continue
             if isinstance(item, Frame):
-                w.add(item)
+                w.add(item, wanted)
                 if frames is not None and w.reached(frames, wanted):
                     complete = True
                     break

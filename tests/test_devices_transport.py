@@ -88,18 +88,19 @@ def test_serial_link_starts_the_fastrak_stamps_arrival_and_keeps_raw_records():
             async with running_link(link):
                 await until(lambda: len(out) >= 40, 3.0)
                 t_after = time.monotonic()
+                seen = len(out)  # the records stamped before t_after (more arrive until the link stops)
         # read after the emulator stopped: it notes a record once its write returned, which
         # can be after the driver already parsed it
-        return link, list(emu.sent), t_after
+        return link, list(emu.sent), t_after, seen
 
-    link, sent, t_after = asyncio.run(main())
+    link, sent, t_after, seen = asyncio.run(main())
     assert states[:2] == [CONNECTING, STREAMING] and link.stats.failures == 0
     assert [r.station for r in out[:8]] == [1, 2, 3, 4, 1, 2, 3, 4]
     by_raw = {s.data: s for s in sent}
     for r in out[:40]:
         s = by_raw[r.raw]  # the raw bytes are exactly what the device sent
         assert np.abs(r.position_m - s.position_m).max() < 1e-5
-    ts = [r.t_s for r in out]
+    ts = [r.t_s for r in out[:seen]]
     assert ts == sorted(ts) and ts[-1] <= t_after
     assert 0.004 < (ts[-1] - ts[0]) / (len(ts) - 1) < 0.02  # about one record per 8.3 ms FASTRAK cycle
 
