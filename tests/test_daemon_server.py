@@ -276,17 +276,22 @@ def test_subscribe_to_some_avatars_at_a_lower_rate():
                 hello = await recv_until(ws, dec, lambda m: isinstance(m, Hello))
                 sitter = next(a.avatar_id for a in hello.avatars if a.name == "sitter")
                 await ws.send(encode_client_message(Subscribe((sitter,), rate_hz=10.0)))
-                await asyncio.sleep(0.3)  # frames already on their way
+                client = next(iter(srv.broadcaster.clients.values()))
+                t0 = time.monotonic()
+                while client.subscription != {sitter}:
+                    assert time.monotonic() - t0 < 5.0, "the server never applied the subscription"
+                    await asyncio.sleep(0.01)
+                # frames of ticks up to now may still be queued for us (or in our socket)
+                applied_at = srv.loop.seq
                 t0, got = time.monotonic(), []
                 while time.monotonic() - t0 < 1.5:
                     m = dec.decode(await ws.recv())
-                    if isinstance(m, FrameMessage):
+                    if isinstance(m, FrameMessage) and m.seq > applied_at:
                         got.append(m)
                 assert {a.avatar_id for f in got for a in f.avatars} == {sitter}
                 sent = [f.t_send_s for f in got[3:]]  # paced from here on
                 rate = (len(sent) - 1) / (sent[-1] - sent[0])
                 assert 8.0 <= rate <= 11.0, rate
-                client = next(iter(srv.broadcaster.clients.values()))
                 assert client.stats.rate_skips > 0 and client.stats.drops == 0
                 await ws.send(encode_client_message(SetRate(None)))  # back to every tick
                 await asyncio.sleep(0.2)

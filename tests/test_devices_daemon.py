@@ -69,6 +69,10 @@ async def collect(ws, dec, seconds: float, into: list, enough=None) -> None:
             into.append((time.monotonic(), dec.decode(await asyncio.wait_for(ws.recv(), left))))
 
 
+# The tests connect with max_queue=None: they stop reading between phases, and websockets'
+# closing handshake waits out close_timeout (10 s) behind a full receive queue.
+
+
 def n_frames(msgs, avatar_id: int) -> int:
     return sum(a.avatar_id == avatar_id for _, m in msgs if isinstance(m, FrameMessage) for a in m.avatars)
 
@@ -81,7 +85,7 @@ def test_client_pose_matches_solving_the_recording_directly():
 
     async def main():
         async with running(cfg) as srv:
-            async with connect(f"ws://127.0.0.1:{srv.port}", compression=None) as ws:
+            async with connect(f"ws://127.0.0.1:{srv.port}", compression=None, max_queue=None) as ws:
                 dec = ClientDecoder()
                 got: list = []
                 tracked = srv.scene.by_name("tracked")
@@ -148,53 +152,64 @@ def test_unplugging_one_device_flags_it_stale_and_it_reconnects_while_others_str
     cfg = server_config([device_avatar("alice", emu_a.port), device_avatar("bob", emu_b.port),
                          {"name": "walker", "solver": "paper", "source": {"recording": str(WALK)}}])
 
+    def alice_events(msgs, kind):
+        return [(t, e) for t, e in msgs if isinstance(e, Event) and e.kind == kind and e.avatar_id == ids["alice"]]
+
+    def alice_back(msgs) -> bool:
+        return len(alice_events(msgs, EventKind.SOURCE_BACK)) == 4 and any(
+            all(a.sensor_valid) for _, a in frames_of(msgs, "alice"))
+
+    def frames_of(msgs, name):
+        """(the server's send time, the avatar's state) of every frame holding the avatar: a
+        client that reads late on a loaded machine must not make the server look late."""
+        return [(m.t_send_s, a) for _, m in msgs if isinstance(m, FrameMessage)
+                for a in m.avatars if a.avatar_id == ids[name]]
+
+    ids: dict[str, int] = {}
+
     async def main():
         async with running(cfg) as srv:
-            ids = {n: srv.scene.by_name(n).id for n in ("alice", "bob", "walker")}
-            async with connect(f"ws://127.0.0.1:{srv.port}", compression=None) as ws:
+            ids.update({n: srv.scene.by_name(n).id for n in ("alice", "bob", "walker")})
+            async with connect(f"ws://127.0.0.1:{srv.port}", compression=None, max_queue=None) as ws:
                 dec = ClientDecoder()
                 before: list = []
                 await collect(ws, dec, 0.8, before)
                 t_unplug = time.monotonic()
                 emu_a.stop()
                 during: list = []
+                # the watchdog (2 s) notices; the frames read until then may be ones sent earlier
                 await collect(ws, dec, 2.9, during)
                 t_replug = time.monotonic()
                 emu_a.start()
                 after: list = []
-                await collect(ws, dec, 2.0, after)
+                await collect(ws, dec, 8.0, after, alice_back)
                 stats = srv.device_sources[ids["alice"]].devices[0].link.stats
-            return ids, before, during, after, t_unplug, t_replug, stats
+            return before, during, after, t_unplug, t_replug, stats
 
     try:
-        ids, before, during, after, t_unplug, t_replug, stats = asyncio.run(main())
+        before, during, after, t_unplug, t_replug, stats = asyncio.run(main())
     finally:
         emu_a.close()
         emu_b.close()
 
-    def frames_of(msgs, name):
-        return [(t, a) for t, m in msgs if isinstance(m, FrameMessage) for a in m.avatars if a.avatar_id == ids[name]]
-
-    def events(msgs, kind):
-        return [(t, e) for t, e in msgs if isinstance(e, Event) and e.kind == kind and e.avatar_id == ids["alice"]]
-
     assert frames_of(before, "alice") and all(all(a.sensor_valid) for _, a in frames_of(before, "alice")[-5:])
-    lost = events(during, EventKind.SOURCE_LOST)
+    lost = alice_events(during, EventKind.SOURCE_LOST)
     assert sorted(e.sensor for _, e in lost) == [0, 1, 2, 3]
-    assert all(t - t_unplug < 2.5 for t, _ in lost), [t - t_unplug for t, _ in lost]
-    stale = [a for t, a in frames_of(during, "alice") if not any(a.sensor_valid)]
+    stale = [(t, a) for t, a in frames_of(during, "alice") if not any(a.sensor_valid)]
     assert stale, "the frames flag alice's sensors as stale"
-    assert all(s == 255 for s in stale[-1].sensor_age_ms)
+    assert stale[0][0] - t_unplug < 2.5, stale[0][0] - t_unplug  # the 2 s watchdog, on the server's clock
+    assert all(s == 255 for s in stale[-1][1].sensor_age_ms)
     # the held pose: the stale frames repeat the last pose
-    assert np.allclose(stale[0].root_pos_m, stale[-1].root_pos_m)
+    assert np.allclose(stale[0][1].root_pos_m, stale[-1][1].root_pos_m)
     # bob and the replayed walker never stopped
     for name in ("bob", "walker"):
-        ts = [t for t, _ in frames_of(during, name)]
-        assert len(ts) > 5 and max(np.diff([t_unplug, *ts, t_replug])) < 1.0, name
-    back = events(after, EventKind.SOURCE_BACK)
+        ts = [t for t, _ in frames_of(during, name) if t > t_unplug]
+        assert len(ts) > 5 and max(np.diff([t_unplug, *ts])) < 1.0, name
+    back = alice_events(after, EventKind.SOURCE_BACK)
     assert sorted(e.sensor for _, e in back) == [0, 1, 2, 3]
-    assert all(t - t_replug < 2.0 for t, _ in back)
-    assert any(all(a.sensor_valid) for _, a in frames_of(after, "alice")[-5:])
+    valid = [t for t, a in frames_of(after, "alice") if all(a.sensor_valid)]
+    # reconnect: a backoff of at most 0.4 s, then the startup sequence (scaled for the emulator)
+    assert valid and valid[0] - t_replug < 2.0, valid[0] - t_replug if valid else None
     assert stats.connects == 2 and stats.losses == 1
 
 
