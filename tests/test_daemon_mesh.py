@@ -74,3 +74,47 @@ def test_body_glb_per_avatar_cached_rebuilt_after_calibration_and_404():
             assert srv.health()["ok"]
 
     asyncio.run(main())
+
+
+def test_a_mesh_request_in_flight_when_the_daemon_stops_is_ended_not_left_hanging(monkeypatch):
+    """A browser whose body.glb request is still being built when the daemon stops must see
+    the connection end (and retry against the next daemon), not wait on it forever."""
+    import threading
+
+    from avatar_server.daemon import bodymesh
+
+    release = threading.Event()
+    real_build = bodymesh._build
+
+    def slow_build(skeleton):
+        release.wait(10.0)
+        return real_build(skeleton)
+
+    monkeypatch.setattr(bodymesh, "_build", slow_build)
+
+    async def main():
+        cfg = make_config()
+        async with running(cfg) as srv:
+            reader, writer = await asyncio.open_connection("127.0.0.1", srv.port)
+            writer.write(b"GET /avatars/0/body.glb HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+            await writer.drain()
+            for _ in range(200):  # until the build started
+                if srv.body_meshes.builds:
+                    break
+                await asyncio.sleep(0.01)
+            assert srv.body_meshes.builds == 1
+            stop = asyncio.ensure_future(srv.stop())
+            t0 = asyncio.get_running_loop().time()
+            try:
+                got = await asyncio.wait_for(reader.read(), cfg.server.shutdown_timeout_s + 2.0)
+            except ConnectionResetError:
+                got = b""
+            waited = asyncio.get_running_loop().time() - t0
+            await stop
+            writer.close()
+            release.set()
+        return got, waited
+
+    got, waited = asyncio.run(main())
+    assert got == b"" or not got.startswith(b"HTTP/1.1 200"), got[:80]
+    assert waited < make_config().server.shutdown_timeout_s + 1.0, waited

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 from daemon_thread import Daemon
 
+from avatar_server.daemon import bodymesh
 from avatar_server.daemon.config import load_config
 from avatar_server.offline import bundled_recordings_dir
 from avatar_server.skeleton import forward_kinematics
@@ -204,6 +205,38 @@ def test_the_page_reconnects_by_itself_after_a_daemon_restart_on_the_same_port(p
         assert page.locator("#status").get_attribute("data-state") == "open"
         assert page.errors == []
         save_screenshot(page, tmp_path, "viewer-after-restart.png")
+    finally:
+        daemon.close()
+
+
+def test_a_mesh_request_cut_off_by_a_daemon_restart_is_made_again_to_the_new_daemon(page, tmp_path, monkeypatch):
+    """The first daemon stops while it is still building the body mesh the page asked for:
+    the page keeps its avatars (same ids and skeletons) and gets the mesh from the next one."""
+    release = threading.Event()
+    real_build = bodymesh._build
+
+    def stalled_build(skeleton):
+        release.wait(10.0)
+        raise RuntimeError("the first daemon never finishes this build")
+
+    monkeypatch.setattr(bodymesh, "_build", stalled_build)
+    daemon = start_daemon(tmp_path)
+    port = daemon.srv.port
+    try:
+        open_viewer(page, port)
+        assert daemon.srv.body_meshes.builds >= 1
+        assert not any(a["mesh"] for a in page.evaluate("() => avatarViewer.avatars()"))
+    finally:
+        threading.Timer(1.0, release.set).start()  # after the daemon stopped
+        daemon.close()
+    monkeypatch.setattr(bodymesh, "_build", real_build)
+    daemon = start_daemon(tmp_path, port)
+    try:
+        page.wait_for_function("() => avatarViewer.connected && avatarViewer.stats.hellos >= 2",
+                               timeout=PAGE_TIMEOUT_MS)
+        page.wait_for_function("() => avatarViewer.avatars().every(a => a.mesh)", timeout=PAGE_TIMEOUT_MS)
+        assert daemon.srv.body_meshes.builds >= 1
+        assert page.errors == []
     finally:
         daemon.close()
 

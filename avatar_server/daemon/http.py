@@ -66,12 +66,23 @@ async def _body_glb(path: str, request: Request, body_mesh: BodyMesh) -> Respons
 
 
 def make_process_request(metrics: Metrics, health: Callable[[], dict], body_mesh: BodyMesh | None = None,
-                         web: WebFiles | None = None) -> Callable:
+                         web: WebFiles | None = None, in_flight: set[ServerConnection] | None = None) -> Callable:
     """The ``process_request`` hook: health is a callable giving the /healthz JSON
     (with "ok": bool; a False answers 503); body_mesh serves the avatars' meshes; web
-    the viewer's files (None: no viewer)."""
+    the viewer's files (None: no viewer). in_flight, when given, holds the connections
+    whose request is being answered (a stopping daemon aborts them: websockets does not
+    close a connection still in its HTTP phase)."""
 
     async def process_request(connection: ServerConnection, request: Request) -> Response | None:
+        if in_flight is None:
+            return await answer(request)
+        in_flight.add(connection)
+        try:
+            return await answer(request)
+        finally:
+            in_flight.discard(connection)
+
+    async def answer(request: Request) -> Response | None:
         path = request.path.split("?", 1)[0]
         if body_mesh is not None and path.startswith("/avatars/") and path.endswith("/body.glb"):
             return await _body_glb(path, request, body_mesh)

@@ -93,6 +93,7 @@ class AvatarServer:
         self._event_tasks: set[asyncio.Task] = set()
         self._loop_task: asyncio.Task | None = None
         self._connections: dict[int, ServerConnection] = {}
+        self._http_in_flight: set[ServerConnection] = set()  # HTTP requests being answered
         self._data_cache: dict[tuple, SourceData] = {}
         self.body_meshes = BodyMeshes()
         self._stop = asyncio.Event()
@@ -118,7 +119,8 @@ class AvatarServer:
         lim = cfg.limits
         self.ws = await serve(
             self._handle, cfg.server.host, cfg.server.port,
-            process_request=make_process_request(self.metrics, self.health, self.body_mesh, self.web),
+            process_request=make_process_request(self.metrics, self.health, self.body_mesh, self.web,
+                                                 self._http_in_flight),
             compression=None,  # quantized pose bytes barely compress; deflate costs CPU and ~50 KiB per client
             max_size=lim.max_message_bytes * HARD_MESSAGE_CAP_FACTOR,
             max_queue=16,
@@ -161,9 +163,11 @@ class AvatarServer:
             for c in self.broadcaster.clients.copy().values():
                 await self.broadcaster.remove(c)
             await self._each_connection(lambda c: c.close(CLOSE_GOING_AWAY, reason), timeout / 2)
-            for c in list(self._connections.values()):
-                if c.transport is not None:
-                    c.transport.abort()  # did not close in time
+            # What did not close in time, and HTTP requests still being answered (a body mesh
+            # being built): abort, so the peer sees the connection end instead of waiting forever.
+            for c in [*self._connections.values(), *self._http_in_flight]:
+                if c.transport is not None and not c.transport.is_closing():
+                    c.transport.abort()
             with contextlib.suppress(asyncio.TimeoutError):
                 await asyncio.wait_for(self.ws.wait_closed(), timeout=max(timeout / 4, 0.5))
         await asyncio.to_thread(self.loop.close)

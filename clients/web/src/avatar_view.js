@@ -15,6 +15,7 @@ import { Rig } from './kinematics.js';
 const HEAD_JOINT = 'skullbase';
 const LABEL_ABOVE_HEAD_M = 0.24;
 const UP = new THREE.Vector3(0, 1, 0);
+const MESH_TIMEOUT_MS = 60000; // a first build on a loaded machine takes seconds; a request the daemon dropped, forever
 
 function jointRadius(name) {
   if (/carp|phalang/.test(name)) return 0.008; // hand and toe joints
@@ -39,6 +40,7 @@ export class AvatarView {
     this.meshRoot = null;
     this.meshError = null;
     this.meshLoading = null;
+    this.meshAbort = null;
     this.disposed = false;
     this.latest = null; // {seq, t_send_s, state, worldPos, worldQuat}
     this.buildStick();
@@ -71,11 +73,17 @@ export class AvatarView {
 
   /**
    * Load the body mesh (a GLTFLoader and the URL), once: a second call while it loads or after
-   * it loaded gets the same promise. On failure the stick figure stays and a later call tries again.
+   * it loaded gets the same promise, which resolves to true (loaded), false (failed: the stick
+   * figure stays, meshError says why, a later call tries again) or null (abandoned by
+   * abortMeshLoad). A request unanswered after MESH_TIMEOUT_MS counts as failed.
    */
   loadMesh(loader, url) {
     if (!this.meshLoading) {
-      this.meshLoading = this.load(loader, url).then((ok) => {
+      const abort = new AbortController();
+      this.meshAbort = abort;
+      this.meshLoading = this.load(loader, url, abort.signal).then((ok) => {
+        if (abort.signal.aborted) return null;
+        this.meshAbort = null;
         if (!ok) this.meshLoading = null;
         return ok;
       });
@@ -83,14 +91,26 @@ export class AvatarView {
     return this.meshLoading;
   }
 
-  async load(loader, url) {
+  /** Give up a load in flight (it was asked of a connection that has since closed, whose
+   * answer may never come); the next loadMesh starts a new request. */
+  abortMeshLoad() {
+    this.meshAbort?.abort();
+    this.meshAbort = null;
+    this.meshLoading = null;
+  }
+
+  async load(loader, url, signal) {
     let gltf;
     try {
-      gltf = await loader.loadAsync(url);
+      const res = await fetch(url, { signal: AbortSignal.any([signal, AbortSignal.timeout(MESH_TIMEOUT_MS)]) });
+      if (!res.ok) throw new Error(`HTTP ${res.status} ${res.statusText}`);
+      gltf = await loader.parseAsync(await res.arrayBuffer(), '');
     } catch (e) {
-      this.meshError = `${url}: ${e.message ?? e}`;
+      if (signal.aborted) return false;
+      this.meshError = `${url}: ${e.name === 'TimeoutError' ? `no answer in ${MESH_TIMEOUT_MS / 1000} s` : e.message ?? e}`;
       return false;
     }
+    if (this.disposed || signal.aborted) return false;
     if (this.disposed) return false;
     const json = gltf.parser.json;
     const byName = new Map();

@@ -77,7 +77,7 @@ function addAvatar(info, index, old) {
 function loadMesh(view, attempt = 0) {
   clearTimeout(view.retryTimer); // one chain of attempts per avatar
   view.loadMesh(loader, `avatars/${view.info.id}/body.glb`).then((ok) => {
-    if (ok || view.disposed) return;
+    if (ok !== false || view.disposed) return; // loaded, or abandoned for a newer attempt
     console.info(`showing ${view.info.name} as a stick figure: ${view.meshError}`);
     // a daemon restarting, or still building the mesh (a slow first build can outlast the
     // HTTP request), answers later: try again with backoff; a 404 will not change
@@ -126,7 +126,10 @@ function onHello(msg, tRecvS) {
       removeAvatar(info.id);
       entry = undefined;
     }
-    if (entry && !entry.view.meshLoading) loadMesh(entry.view); // kept from the last connection, still without its mesh
+    if (entry && !entry.view.nodes) { // kept from the last connection, still without its mesh:
+      entry.view.abortMeshLoad(); // a request to the old connection may never be answered
+      loadMesh(entry.view);
+    }
     entry = entry ?? addAvatar(info, i);
     entry.view.info = info;
     entry.lost.clear();
