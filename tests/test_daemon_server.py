@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import socket
 import time
 from dataclasses import replace
@@ -243,6 +244,42 @@ def test_healthz_and_metrics_on_the_websocket_port():
                     assert name in body, name
 
     asyncio.run(main())
+
+
+def test_a_failing_tick_is_counted_logged_once_and_the_daemon_recovers(caplog):
+    async def main():
+        async with running(make_config()) as srv:
+            real = srv.loop.codec.encode
+            broken = True
+
+            def encode(solved, t):
+                if broken:
+                    raise RuntimeError("an encoder bug")
+                return real(solved, t)
+
+            srv.loop.codec.encode = encode
+            t0 = time.monotonic()
+            while srv.metrics.ticks_failed < 20:
+                assert time.monotonic() - t0 < 10.0, srv.metrics.ticks_failed
+                await asyncio.sleep(0.02)
+            assert not srv.health()["ok"] and srv.health()["ticks_failed"] >= 20
+            status, _, body = await http_get(srv.port, "/metrics")
+            assert status == 200 and "avatar_server_ticks_failed_total" in body
+            status, _, _ = await http_get(srv.port, "/healthz")
+            assert status == 503
+            ticks = srv.metrics.ticks
+            broken = False
+            async with connect(url(srv), compression=None) as ws:
+                dec = ClientDecoder()
+                for _ in range(3):
+                    await recv_until(ws, dec, lambda m: isinstance(m, FrameMessage))
+            assert srv.metrics.ticks > ticks and srv.health()["ok"] and srv.loop.failing == 0
+
+    caplog.set_level(logging.INFO, logger="avatar_server.daemon.loop")
+    asyncio.run(main())
+    failed = [r for r in caplog.records if r.getMessage() == "solve tick failed"]
+    assert len(failed) == 1 and failed[0].exc_info is not None  # one traceback, not one per tick
+    assert any(r.getMessage() == "solve ticks succeed again" for r in caplog.records)
 
 
 def test_solving_on_a_worker_thread_serves_the_same_stream():

@@ -56,9 +56,9 @@ def device_avatar(name: str, port: str, **source) -> dict:
     return {"name": name, "solver": "paper", "source": {"devices": [fastrak_device(port)], **source}}
 
 
-def server_config(avatars: list[dict]):
+def server_config(avatars: list[dict], rate_hz: float = 480.0):
     return config_from_dict({"server": {"port": 0, "shutdown_timeout_s": 1.0},
-                             "tick": {"rate_hz": 480.0}, "avatar": avatars}, None)
+                             "tick": {"rate_hz": rate_hz}, "avatar": avatars}, None)
 
 
 async def collect(ws, dec, seconds: float, into: list, enough=None) -> None:
@@ -69,8 +69,11 @@ async def collect(ws, dec, seconds: float, into: list, enough=None) -> None:
             into.append((time.monotonic(), dec.decode(await asyncio.wait_for(ws.recv(), left))))
 
 
-# The tests connect with max_queue=None: they stop reading between phases, and websockets'
-# closing handshake waits out close_timeout (10 s) behind a full receive queue.
+# The tests' clients share the event loop with the daemon and read in bursts: websockets'
+# closing handshake waits out close_timeout behind a full receive queue, so it is short. (An
+# unbounded queue would hide the backpressure that makes the daemon drop frames for a slow
+# reader: a client on a loaded machine would fall seconds behind.)
+CLOSE_TIMEOUT_S = 1.0
 
 
 def n_frames(msgs, avatar_id: int) -> int:
@@ -85,7 +88,7 @@ def test_client_pose_matches_solving_the_recording_directly():
 
     async def main():
         async with running(cfg) as srv:
-            async with connect(f"ws://127.0.0.1:{srv.port}", compression=None, max_queue=None) as ws:
+            async with connect(f"ws://127.0.0.1:{srv.port}", compression=None, close_timeout=CLOSE_TIMEOUT_S) as ws:
                 dec = ClientDecoder()
                 got: list = []
                 tracked = srv.scene.by_name("tracked")
@@ -149,11 +152,16 @@ def test_unplugging_one_device_flags_it_stale_and_it_reconnects_while_others_str
     frame = transmitter_frame(origin_m=ORIGIN)
     emu_a = FastrakEmulator(RecordingSource(rec), frame).start()
     emu_b = FastrakEmulator(RecordingSource(rec), frame).start()
+    # 120 Hz ticks: the client here shares the daemon's event loop, which must leave it time to read
     cfg = server_config([device_avatar("alice", emu_a.port), device_avatar("bob", emu_b.port),
-                         {"name": "walker", "solver": "paper", "source": {"recording": str(WALK)}}])
+                         {"name": "walker", "solver": "paper", "source": {"recording": str(WALK)}}], rate_hz=120.0)
 
     def alice_events(msgs, kind):
         return [(t, e) for t, e in msgs if isinstance(e, Event) and e.kind == kind and e.avatar_id == ids["alice"]]
+
+    def alice_lost(msgs) -> bool:
+        return len(alice_events(msgs, EventKind.SOURCE_LOST)) == 4 and any(
+            not any(a.sensor_valid) for _, a in frames_of(msgs, "alice"))
 
     def alice_back(msgs) -> bool:
         return len(alice_events(msgs, EventKind.SOURCE_BACK)) == 4 and any(
@@ -170,15 +178,16 @@ def test_unplugging_one_device_flags_it_stale_and_it_reconnects_while_others_str
     async def main():
         async with running(cfg) as srv:
             ids.update({n: srv.scene.by_name(n).id for n in ("alice", "bob", "walker")})
-            async with connect(f"ws://127.0.0.1:{srv.port}", compression=None, max_queue=None) as ws:
+            async with connect(f"ws://127.0.0.1:{srv.port}", compression=None, close_timeout=CLOSE_TIMEOUT_S) as ws:
                 dec = ClientDecoder()
                 before: list = []
                 await collect(ws, dec, 0.8, before)
                 t_unplug = time.monotonic()
                 emu_a.stop()
                 during: list = []
-                # the watchdog (2 s) notices; the frames read until then may be ones sent earlier
-                await collect(ws, dec, 2.9, during)
+                # the watchdog (2 s) notices; a client on a loaded machine reads late, so read on
+                # until the events and a stale frame are in (the times checked are the server's)
+                await collect(ws, dec, 10.0, during, alice_lost)
                 t_replug = time.monotonic()
                 emu_a.start()
                 after: list = []
@@ -208,8 +217,9 @@ def test_unplugging_one_device_flags_it_stale_and_it_reconnects_while_others_str
     back = alice_events(after, EventKind.SOURCE_BACK)
     assert sorted(e.sensor for _, e in back) == [0, 1, 2, 3]
     valid = [t for t, a in frames_of(after, "alice") if all(a.sensor_valid)]
-    # reconnect: a backoff of at most 0.4 s, then the startup sequence (scaled for the emulator)
-    assert valid and valid[0] - t_replug < 2.0, valid[0] - t_replug if valid else None
+    # reconnect: a backoff of at most 0.4 s, maybe an attempt begun before the replug that times
+    # out (0.6 s), then the startup sequence (about 20 commands, scaled for the emulator)
+    assert valid and valid[0] - t_replug < 3.0, valid[0] - t_replug if valid else None
     assert stats.connects == 2 and stats.losses == 1
 
 

@@ -121,6 +121,26 @@ def test_one_call_for_all_avatars_gives_the_reference_bytes(solved, monkeypatch,
         assert batch.stream(ids[0]).last_frame == refs[ids[0]].last_frame
 
 
+def test_fresh_avatars_together_after_a_tick_of_one(solved):
+    """A tick of one avatar keeps its reconstruction as lists; a later tick where every avatar
+    is new (their first frames, or all reset: the daemon after a reconnect) has no delta base."""
+    skel, pose, t_s = solved("cmu_75_17_sit.avrec")
+    lq = pose.local_quat()
+    batch = BatchEncoder(skel.parents)
+    refs = {}
+    for k in (0, 1, 2):
+        batch.add(k, skel)
+        refs[k] = ReferenceEncoder(skel, k)
+    for tick, ids in enumerate(([0], [1, 2], [0, 1, 2], [0], [1, 2])):
+        if tick == 3:
+            for k in (1, 2):
+                batch.reset(k)
+                refs[k].reset()
+        frames = [_frame(pose, lq, tick, float(t_s[tick]), k) for k in ids]
+        for k, f, sec in zip(ids, frames, batch.encode_frames(ids, frames), strict=True):
+            _same(refs[k].encode(f), sec, back=())
+
+
 def test_the_array_api_and_rotation_matrices_give_the_same_bytes(solved):
     skel, pose, t_s = solved("cmu_75_17_sit.avrec")
     a, b = BatchEncoder(skel.parents), BatchEncoder(skel.parents)

@@ -34,6 +34,9 @@ from .scene import Avatar, GroupInput, Scene, SolvedAvatar
 log = logging.getLogger("avatar_server.daemon.loop")
 
 
+FAILURE_LOG_S = 10.0
+"""While ticks keep failing, one log line this often (the first failure logs its traceback)."""
+
 TickObserver = Callable[[Tick, list[SolvedAvatar]], None]
 """Called after each published tick with what was solved (tests and benchmarks use it)."""
 
@@ -49,6 +52,8 @@ class SolveLoop:
         self._solving = False
         self._pending: list[tuple[Callable[[], Any], asyncio.Future]] = []
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="solve")
+        self.failing = 0  # ticks failed in a row
+        self._failure_logged_s = 0.0
 
     @property
     def encoders(self) -> dict[int, AvatarStream]:
@@ -153,12 +158,29 @@ class SolveLoop:
                     self.metrics.ticks_skipped += late
                 next_start += (late + 1) * period
             try:
-                await self.tick_once()
+                tick = await self.tick_once()
             except asyncio.CancelledError:
                 raise
             except Exception:
-                # A solver bug must not take the daemon down; it is logged and the loop goes on.
-                log.exception("solve tick failed")
+                # A solver or encoder bug must not take the daemon down: counted, logged (the first
+                # failure of a run with its traceback, then a line every FAILURE_LOG_S), and the
+                # loop goes on; a run of failures makes /healthz report not ok.
+                self._tick_failed()
+            else:
+                if self.failing and tick is not None:
+                    log.warning("solve ticks succeed again", extra={"failed_ticks": self.failing})
+                    self.failing = 0
+
+    def _tick_failed(self) -> None:
+        self.metrics.ticks_failed += 1
+        self.failing += 1
+        now = self.clock()
+        if self.failing == 1:
+            log.exception("solve tick failed")
+            self._failure_logged_s = now
+        elif now - self._failure_logged_s >= FAILURE_LOG_S:
+            log.error("solve ticks still failing", extra={"failed_ticks": self.failing})
+            self._failure_logged_s = now
 
     def close(self) -> None:
         """Wait for an in-flight solve (at most one tick) and stop the worker thread."""

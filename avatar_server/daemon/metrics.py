@@ -56,6 +56,7 @@ class ClientStats:
 class Metrics:
     ticks: int = 0
     ticks_skipped: int = 0  # fixed policy: ticks missed because a solve overran
+    ticks_failed: int = 0  # ticks whose solve or encode raised (logged; the loop goes on)
     frames_solved: int = 0  # avatar frames (one avatar, one tick)
     frames_sent: int = 0  # frame messages written to clients
     bytes_sent: int = 0
@@ -86,6 +87,8 @@ class Metrics:
         counter("avatar_server_ticks_total", self.ticks, "Solve ticks run.")
         counter("avatar_server_ticks_skipped_total", self.ticks_skipped,
                 "Ticks skipped because a solve overran the tick period.")
+        counter("avatar_server_ticks_failed_total", self.ticks_failed,
+                "Ticks whose solve or encode failed (a bug: see the log).")
         counter("avatar_server_frames_solved_total", self.frames_solved, "Avatar frames solved.")
         counter("avatar_server_frames_sent_total", self.frames_sent, "Frame messages sent to clients.")
         counter("avatar_server_bytes_sent_total", self.bytes_sent, "Bytes of frame messages sent to clients.")

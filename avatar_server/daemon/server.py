@@ -209,10 +209,11 @@ class AvatarServer:
                 loop.remove_signal_handler(sig)
 
     def health(self) -> dict:
-        return {"ok": not self._stopping and self._loop_task is not None and not self._loop_task.done(),
+        return {"ok": not self._stopping and self._loop_task is not None and not self._loop_task.done()
+                and self.loop.failing == 0,
                 "version": __version__, "uptime_s": round(self.clock() - self.started_s, 3),
                 "clients": len(self.broadcaster.clients), "avatars": [a.name for a in self.scene.avatars.values()],
-                "ticks": self.metrics.ticks,
+                "ticks": self.metrics.ticks, "ticks_failed": self.metrics.ticks_failed,
                 **({"devices": {self.scene.avatars[aid].name: src.states for aid, src in self.device_sources.items()
                                 if aid in self.scene.avatars}} if self.device_sources else {})}
 

@@ -518,7 +518,7 @@ class BatchEncoder:
         pos = self._lay.pos
         if nb >= WALK_MIN_AVATARS:
             self._flush_lists()
-        if self._lists:  # each delta's base: (J, D) wire order
+        if self._lists and len(d):  # each delta's base: (J, D) wire order
             base = np.array([self._lists[rows[i]][0] if rows[i] in self._lists else self._vals[:, rows[i]]
                              for i in d.tolist()], dtype=np.int64).reshape(len(d), -1).T[pos]
         else:
