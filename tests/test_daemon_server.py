@@ -106,7 +106,7 @@ def test_fifty_clients_get_every_frame_and_a_stalled_one_does_not_slow_them():
             received: list[list[bytes]] = [[] for _ in range(n_clients)]
 
             async def client(i: int):
-                async with connect(url(srv), compression=None) as ws:
+                async with connect(url(srv), compression=None, close_timeout=1.0) as ws:
                     while not stop.is_set():
                         with contextlib.suppress(asyncio.TimeoutError):
                             received[i].append(await asyncio.wait_for(ws.recv(), 0.2))
@@ -114,25 +114,27 @@ def test_fifty_clients_get_every_frame_and_a_stalled_one_does_not_slow_them():
             tasks = [asyncio.create_task(client(i)) for i in range(n_clients)]
             stalled = stalled_client(srv.port)
             await asyncio.sleep(stream_s)
-            stalled_stats = [c for c in srv.broadcaster.clients.values()]
+            clients = list(srv.broadcaster.clients.values())
+            # the counts now: frames offered while the clients close count as drops too
+            drops = {c.id: c.stats.drops for c in clients}
             conns = dict(srv._connections)
             stop.set()
             await asyncio.gather(*tasks)
-            by_drops = sorted(stalled_stats, key=lambda c: c.stats.drops)
+            by_drops = sorted(clients, key=lambda c: drops[c.id])
             worst = by_drops[-1]
             stalled_conn = conns[worst.id]
             buffered = stalled_conn.transport.get_write_buffer_size()
             stalled.close()
             encoders = {aid: enc.error_bound_m for aid, enc in srv.loop.encoders.items()}
-            return skeletons, by_drops, worst, buffered, encoders, received
+            return skeletons, [drops[c.id] for c in by_drops], worst, buffered, encoders, received
 
     skeletons, by_drops, worst, buffered, bounds, received = asyncio.run(main())
 
     # the stalled client lost frames, its send buffer and slot stayed bounded; nobody else lost any
-    assert worst.stats.drops > 0
+    assert by_drops[-1] > 0
     assert len(worst.slot) <= 2
     assert buffered <= 4096 + 4096, buffered  # write limit plus at most one message
-    assert [c.stats.drops for c in by_drops[:-1]] == [0] * n_clients
+    assert by_drops[:-1] == [0] * n_clients
 
     worst_err = 0.0
     for msgs in received:
