@@ -121,10 +121,12 @@ def test_client_pose_matches_solving_the_recording_directly():
     worst = 0.0
     for st in states:
         # The frame's newest record arrived at t_sensor_s; which records had been written by
-        # then is only known to a few ms on a loaded machine, so try the neighbours too.
+        # then is only known to a few ms on a loaded machine, so try the neighbours too (more
+        # after than before: the emulator notes a record once its write returned, which on a
+        # busy machine can be after the daemon read it, and a station cycle is 4 records).
         k = int(np.searchsorted(times, st.t_sensor_s, side="right"))
         best = None
-        for kk in range(max(k - 3, 1), min(k + 3, len(log)) + 1):
+        for kk in range(max(k - 3, 1), min(k + 8, len(log)) + 1):
             newest: dict[Role, int] = {}
             for _, station, i in log[:kk]:
                 newest[role_of[station]] = i
