@@ -594,10 +594,13 @@ class NaturalLegs:
     On the geometry of one skeleton every avatar has that skeleton; on the geometry of a
     :class:`~avatar_server.solvers.batch.SkeletonBatch` avatar i has skeleton i (B = the
     batch's length), each with its own state machine constants, the geometry vectorized
-    over the batch."""
+    over the batch. From ``crowd_min`` avatars on the state machine runs vectorized over
+    the avatars (:mod:`~avatar_server.solvers.natural_legs_crowd`, the same results): a few
+    avatars tick faster one by one on Python scalars, a crowd as arrays."""
 
     geom: LegGeometry
     params: NaturalLegParams = field(default_factory=NaturalLegParams)
+    crowd_min: int = 64  # from this many avatars on the state machine runs vectorized (natural_legs_crowd)
 
     def __post_init__(self) -> None:
         if self.geom.batched:
@@ -617,9 +620,16 @@ class NaturalLegs:
             self._rules = _Rules(self.geom, self.params)
             self._dims = self._rules.dims
         self._state: list[_Avatar] = []
+        self._crowd = None
 
     def reset(self, n: int) -> None:
-        self._state = [_Avatar() for _ in range(n)]
+        """Fresh state for n avatars: a crowd's as arrays (the same rules vectorized)."""
+        if n >= self.crowd_min:
+            from .natural_legs_crowd import CrowdLegs  # it builds on this module's rules
+
+            self._state, self._crowd = [], CrowdLegs(self._rules_each or self._rules, n)
+        else:
+            self._state, self._crowd = [_Avatar() for _ in range(n)], None
 
     def _inputs(self, root_rot: np.ndarray, root_pos: np.ndarray):
         """The tick's inputs: hips (N, 2, 3) and body yaw (N,) for the geometry, and as
@@ -663,10 +673,16 @@ class NaturalLegs:
         b = len(root_pos)
         if self._rules_each is not None and b != len(self._rules_each):
             raise ValueError(f"{b} avatars for legs of a batch of {len(self._rules_each)} skeletons")
-        if len(self._state) != b:
+        if (self._crowd.n if self._crowd is not None else len(self._state)) != b:
             self.reset(b)
-        hips, yaw, lists = self._inputs(root_rot, root_pos)
-        rows, posture, style = self._run(self._state, lists, floor_y, t_s, kneel_style)
+        if self._crowd is not None:
+            hips = hips_world(self.geom, root_rot, root_pos)
+            yaw = body_yaw(root_rot)
+            rows, posture, style = self._crowd.tick(np.asarray(t_s, dtype=float), root_pos[:, 0], root_pos[:, 2],
+                                                    hips, yaw, root_rot[:, 1, 1], floor_y, np.asarray(kneel_style))
+        else:
+            hips, yaw, lists = self._inputs(root_rot, root_pos)
+            rows, posture, style = self._run(self._state, lists, floor_y, t_s, kneel_style)
         sol = solve_targets(self._dims, root_rot, root_pos, floor_y, self._targets(rows), self.params,
                             hip=hips, yaw=yaw)
         return sol, posture, style
@@ -678,7 +694,7 @@ class NaturalLegs:
         geometry runs once over all frames. One skeleton only (not a batch's geometry)."""
         if self._rules_each is not None:
             raise ValueError("solve_sequence solves one avatar: build NaturalLegs on one skeleton's LegGeometry")
-        self.reset(1)
+        self._state, self._crowd = [_Avatar()], None
         hips, yaw, lists = self._inputs(root_rot, root_pos)
         rows, posture, style = self._run(self._state, lists, floor_y, t_s, kneel_style)
         sol = solve_targets(self._rules.dims, root_rot, root_pos, floor_y, self._targets(rows.reshape(-1, 14)),
