@@ -301,3 +301,32 @@ def test_pausing_one_of_a_batch_holds_its_sensor_time_while_the_other_plays():
             assert all(t <= ev.t_s for t in paused)
 
     asyncio.run(main())
+
+
+def test_replays_started_together_deliver_in_step_and_meet_in_each_tick():
+    # Four walkers replay one 120 Hz recording at seeks a whole number of frames apart. Each
+    # replay takes a moment to set up, so before they shared a start time each ran about a
+    # millisecond behind the one before, and the tick that the first one's sample woke held
+    # the others' samples of the previous frame: up to a period (8 ms) of added latency.
+    walkers = [{"name": f"w{i}", "solver": "paper", "source": {"recording": str(WALK), "seek_s": 0.25 * i}}
+               for i in range(4)]
+    cfg = config_from_dict({"server": {"port": 0, "shutdown_timeout_s": 1.0}, "tick": {"rate_hz": 120.0},
+                            "avatar": walkers}, None)
+    spreads = []
+
+    async def main():
+        async with running(cfg) as srv:
+            def observe(tick, solved):
+                if len(solved) == 4:
+                    t = [s.t_sample_s for s in solved]
+                    spreads.append(max(t) - min(t))
+
+            srv.loop.observers.append(observe)
+            deadline = time.monotonic() + 10.0
+            while len(spreads) < 60 and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+
+    asyncio.run(main())
+    assert len(spreads) >= 60
+    # 0.25 s is 30 frames at 120 Hz; the recording's frame times are rounded to 0.1 us
+    assert float(np.median(spreads)) < 1e-4, f"median spread {np.median(spreads) * 1e3:.2f} ms"

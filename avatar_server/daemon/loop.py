@@ -103,6 +103,12 @@ class SolveLoop:
 
     async def tick_once(self) -> Tick | None:
         """Snapshot, solve, encode, publish; None when no group had fresh input."""
+        # Give way once before the snapshot: every other task runs (clients' reads and sends;
+        # without an await a tick that is always due would starve them), and so do the sources
+        # whose samples fell due in the same moment as the one that woke this tick. Sources
+        # replaying in step (and one device's sensors read in one chunk) then meet in one tick,
+        # instead of all but the first waiting a period for the next.
+        await asyncio.sleep(0)
         inputs = self.scene.snapshot()
         if not inputs:
             return None
@@ -114,9 +120,6 @@ class SolveLoop:
         self._solving = True
         try:
             if self.cfg.solve_on == "loop":
-                # let every other task (clients' reads and sends) run before the loop is busy:
-                # without an await a tick that is always due would never give way to them
-                await asyncio.sleep(0)
                 solved, frames = self._solve_and_encode(inputs)
             else:
                 solved, frames = await asyncio.get_running_loop().run_in_executor(

@@ -31,10 +31,15 @@ class ReplaySource:
     """Replays a source in real time from its timestamps into a sink (an asyncio task)."""
 
     def __init__(self, name: str, data: SourceData, cfg: SourceConfig, sink: SampleSink,
-                 clock: Callable[[], float] = time.monotonic, on_wrap: Callable[[], None] | None = None) -> None:
+                 clock: Callable[[], float] = time.monotonic, on_wrap: Callable[[], None] | None = None,
+                 start_host_s: float | None = None) -> None:
+        """``start_host_s``: the host time the replay starts from (default now). Replays
+        started together should share one, so that recordings with the same frame times
+        deliver their samples in step and meet in one solve tick."""
         self.name, self.data, self.cfg, self.sink, self.clock = name, data, cfg, sink, clock
         self.on_wrap = on_wrap
-        self.cursor = ReplayCursor(data, clock(), rate=cfg.rate, loop=cfg.loop, seek_s=cfg.seek_s)
+        start = clock() if start_host_s is None else float(start_host_s)
+        self.cursor = ReplayCursor(data, start, rate=cfg.rate, loop=cfg.loop, seek_s=cfg.seek_s)
         self._changed = asyncio.Event()
 
     def state(self, host_s: float | None = None) -> ReplayState:

@@ -131,8 +131,9 @@ class AvatarServer:
             logger=logging.getLogger("avatar_server.daemon.websockets"),
         )
         self.web.log_status()
+        t_start = self.clock()  # one start for every replay, so replays in step stay in step
         for aid in list(self.scene.avatars):
-            self._start_source(self.scene.avatars[aid])
+            self._start_source(self.scene.avatars[aid], t_start)
         self._loop_task = asyncio.get_running_loop().create_task(self.loop.run(), name="solve-loop")
         self.metrics.avatars = len(self.scene.avatars)
         log.info("serving", extra={"host": cfg.server.host, "port": self.port,
@@ -243,16 +244,18 @@ class AvatarServer:
             out[a.name] = self._data_cache[key]
         return out
 
-    def _add_avatar(self, cfg: AvatarConfig, data: SourceData, n_avatars: int, start_source: bool = True) -> Avatar:
+    def _add_avatar(self, cfg: AvatarConfig, data: SourceData, n_avatars: int, start_source: bool = True,
+                    start_host_s: float | None = None) -> Avatar:
         a = self.scene.add(cfg, data)
         self.loop.new_stream(a)
         if self.recorder is not None:
             self.recorder.add(a, n_avatars)
         if start_source:
-            self._start_source(a)
+            self._start_source(a, start_host_s)
         return a
 
-    def _start_source(self, a: Avatar) -> None:
+    def _start_source(self, a: Avatar, start_host_s: float | None = None) -> None:
+        """Start the avatar's source task; a replay starts from ``start_host_s`` (default now)."""
         aid = a.id
 
         def sink(samples, raws) -> None:
@@ -269,7 +272,7 @@ class AvatarServer:
             self.device_sources[aid] = src
         else:
             src = ReplaySource(a.name, a.data, a.cfg.source, sink, self.clock,
-                               on_wrap=lambda: self._replay_event(aid))
+                               on_wrap=lambda: self._replay_event(aid), start_host_s=start_host_s)
             self.replays[aid] = [src]
         self._sources[aid] = asyncio.get_running_loop().create_task(src.run(), name=f"source-{a.name}")
 
@@ -338,8 +341,10 @@ class AvatarServer:
             gone = self.scene.avatars[aid]
             await self._remove_avatar(aid)
             await self._tell_all(codec.event_bytes(EventKind.AVATAR_LEFT, gone, self.clock()))
+        t_start = self.clock()
         for c in add:
-            a = await self.loop.control(lambda c=c: self._add_avatar(c, datas[c.name], len(new.avatars)))
+            a = await self.loop.control(lambda c=c: self._add_avatar(c, datas[c.name], len(new.avatars),
+                                                                     start_host_s=t_start))
             await self._tell_all(codec.event_bytes(EventKind.AVATAR_JOINED, a, self.clock()))
         if (new.server.host, new.server.port, new.limits) != (self.config.server.host, self.config.server.port,
                                                               self.config.limits):
