@@ -263,6 +263,37 @@ def test_subscription_filters_avatars_and_forces_keyframes():
     assert sections == [ticks[1].frames[1].section.key]
 
 
+def test_clients_that_kept_up_share_one_message_per_tick_and_others_get_their_own():
+    from avatar_server.wire.codec import assemble_frame_message as assemble
+
+    ticks = _ticks(4, avatars=(0, 1, 2))
+    a, b, late, one = _client(), _client(), _client(), _client()
+    one.subscribe(frozenset({2}))
+    for c in (a, b, late, one):
+        c.offer(ticks[0])
+        c.take_message(assemble)
+    for t in ticks[1:3]:
+        for c in (a, b, one):
+            c.offer(t)
+            assert c.take_message(assemble) is not None
+        late.offer(t)  # behind: it takes nothing until ticks[3]
+    ma, mb = a.take_message(assemble), b.take_message(assemble)
+    assert ma is None and mb is None  # taken already
+    for c in (a, b, late, one):
+        c.offer(ticks[3])
+    ma, mb, ml, mo = (c.take_message(assemble) for c in (a, b, late, one))
+    assert ma[0] is mb[0]  # assembled once, shared
+    frames = ticks[3].frames
+    assert ma == (assemble(4, 3.0, [f.section.delta for f in frames]), 3.0)
+    assert ml == (assemble(4, 3.0, [f.section.bytes_for(1) for f in frames]), 3.0)  # base: ticks[0]
+    assert mo == (assemble(4, 3.0, [frames[2].section.delta]), 3.0)
+    assert late.stats.drops == 6 and a.stats.drops == 0  # ticks[1] and [2] replaced, 3 avatars each
+    # the cache never hands a client a delta against a base it does not hold
+    fresh = _client()
+    fresh.offer(ticks[3])
+    assert fresh.take_message(assemble)[0] == assemble(4, 3.0, [f.section.key for f in frames])
+
+
 def test_metrics_render_prometheus_text():
     m = Metrics()
     m.clients[3] = ClientStats(frames_sent=5, drops=2)

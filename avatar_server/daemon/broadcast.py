@@ -48,11 +48,21 @@ class AvatarFrame:
 
 @dataclass(frozen=True)
 class Tick:
-    """Everything one solve tick produced, as handed to the broadcaster."""
+    """Everything one solve tick produced, as handed to the broadcaster.
+
+    ``messages`` caches the frame messages built from this tick alone, keyed by the
+    avatars and the base frames they were encoded against: clients that kept up all get
+    the same bytes, assembled once.
+    """
 
     seq: int
     t_send_s: float
     frames: tuple[AvatarFrame, ...]
+    messages: dict = field(default_factory=dict, compare=False, repr=False)
+    by_avatar: dict = field(init=False, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "by_avatar", {f.avatar_id: f for f in self.frames})
 
 
 class Client:
@@ -68,6 +78,7 @@ class Client:
         self.slot: dict[int, AvatarFrame] = {}
         self.slot_seq = 0
         self.slot_t_send_s = 0.0
+        self._slot_tick: Tick | None = None  # the tick that filled the whole slot, if one did
         self.sent_frame: dict[int, int] = {}  # avatar -> the frame number last sent
         self.wake = asyncio.Event()
         self.task: asyncio.Task | None = None
@@ -87,21 +98,28 @@ class Client:
 
     def offer(self, tick: Tick) -> None:
         """Put the tick's sections into the slot (never blocks)."""
-        took = False
-        for f in tick.frames:
-            if not self.wants(f.avatar_id):
-                continue
-            if f.avatar_id in self.slot:
-                # The older one was never sent: skipped on purpose while the client's rate
-                # interval runs, else dropped because the client is behind.
-                if self._pacing:
-                    self.stats.rate_skips += 1
-                else:
-                    self.stats.drops += 1
-            self.slot[f.avatar_id] = f
-            took = True
+        if not tick.frames:
+            return
+        if not self.slot and self.subscription is None:
+            self.slot = dict(tick.by_avatar)  # the usual case: a client of every avatar that kept up
+            took = len(self.slot)
+        else:
+            took = 0
+            for f in tick.frames:
+                if not self.wants(f.avatar_id):
+                    continue
+                if f.avatar_id in self.slot:
+                    # The older one was never sent: skipped on purpose while the client's rate
+                    # interval runs, else dropped because the client is behind.
+                    if self._pacing:
+                        self.stats.rate_skips += 1
+                    else:
+                        self.stats.drops += 1
+                self.slot[f.avatar_id] = f
+                took += 1
         if took:
             self.slot_seq, self.slot_t_send_s = tick.seq, tick.t_send_s
+            self._slot_tick = tick if took == len(self.slot) else None
             self.wake.set()
 
     def take(self) -> tuple[int, float, list[bytes], float] | None:
@@ -115,7 +133,31 @@ class Client:
             self.sent_frame[aid] = f.section.frame
             newest = max(newest, f.t_sample_s)
         self.slot = {}
+        self._slot_tick = None
         return self.slot_seq, self.slot_t_send_s, sections, newest
+
+    def take_message(self, assemble: Assemble) -> tuple[bytes, float] | None:
+        """Empty the slot into one frame message: (bytes, newest sample time). A slot that
+        one tick filled reuses the message another client with the same bases was given."""
+        tick = self._slot_tick
+        if tick is None or not self.slot:
+            got = self.take()
+            if got is None:
+                return None
+            seq, t_send, sections, newest = got
+            return assemble(seq, t_send, sections), newest
+        sent = self.sent_frame
+        key = (tuple(self.slot), tuple(map(sent.get, self.slot)))
+        hit = tick.messages.get(key)
+        if hit is None:
+            seq, t_send, sections, newest = self.take()
+            hit = tick.messages[key] = (assemble(seq, t_send, sections), newest)
+        else:
+            for aid, f in self.slot.items():
+                sent[aid] = f.section.frame
+            self.slot = {}
+            self._slot_tick = None
+        return hit
 
     async def run(self, assemble: Assemble, metrics: Metrics, clock: Callable[[], float]) -> None:
         """The send task: wait for the slot, honour the rate, send, repeat until cancelled."""
@@ -132,11 +174,10 @@ class Client:
                     finally:
                         self._pacing = False
                 self._next_send_s = max(self._next_send_s + 1.0 / self.rate_hz, clock())
-            got = self.take()
+            got = self.take_message(assemble)
             if got is None:
                 continue
-            seq, t_send, sections, newest = got
-            msg = assemble(seq, t_send, sections)
+            msg, newest = got
             await self._send(msg)
             now = clock()
             self.stats.frames_sent += 1
@@ -196,5 +237,6 @@ class Broadcaster:
         """An avatar left the scene or got a new stream: clear it from every slot, so
         each client's next frame of it is a keyframe."""
         for c in self.clients.values():
-            c.slot.pop(avatar_id, None)
+            if c.slot.pop(avatar_id, None) is not None:
+                c._slot_tick = None  # the slot no longer holds the whole tick
             c.sent_frame.pop(avatar_id, None)
