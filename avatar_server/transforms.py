@@ -178,6 +178,23 @@ def quat_from_matrix(m: np.ndarray) -> np.ndarray:
     """
     m = np.asarray(m, dtype=float)
     flat = m.reshape(-1, 9)
+    out = np.empty((len(flat), 4))
+    if len(flat) <= _QFM_CHUNK:
+        _quat_from_matrix_rows(flat, out)
+    else:
+        # in chunks that keep the temporaries in cache: for a crowd's 87,000 joints that is
+        # faster than one pass, with the same results (each row is on its own)
+        for i in range(0, len(flat), _QFM_CHUNK):
+            _quat_from_matrix_rows(flat[i:i + _QFM_CHUNK], out[i:i + _QFM_CHUNK])
+    return out.reshape(m.shape[:-2] + (4,))
+
+
+_QFM_CHUNK = 8192
+"""quat_from_matrix: rotations per pass (its ~14 temporaries of this many floats fit in L2)."""
+
+
+def _quat_from_matrix_rows(flat: np.ndarray, out: np.ndarray) -> None:
+    """:func:`quat_from_matrix` of (n, 9) row-major matrices into out (n, 4)."""
     n = len(flat)
     # one transposed copy: the sums below then run over contiguous rows
     m00, m01, m02, m10, m11, m12, m20, m21, m22 = flat.T.copy()
@@ -209,9 +226,7 @@ def quat_from_matrix(m: np.ndarray) -> np.ndarray:
     np.sqrt(s, out=s)
     np.copyto(s, EPS, where=s < EPS)  # max(norm, EPS), NaN staying NaN
     np.negative(s, out=s, where=q[0] < 0)  # w >= 0: q / -norm is exactly -(q / norm)
-    out = np.empty((n, 4))
     np.divide(q, s, out=out.T)
-    return out.reshape(m.shape[:-2] + (4,))
 
 
 _QFM_DIAG = np.array([0, 4, 5, 6])

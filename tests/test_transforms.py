@@ -520,3 +520,17 @@ def test_small_and_large_batches_take_the_same_products(n):
     expected = np.concatenate([(pw * qw - np.sum(pv * qv, axis=1))[:, None],
                                pw[:, None] * qv + qw[:, None] * pv + np.cross(pv, qv)], axis=1)
     np.testing.assert_allclose(quat_multiply(p, q), expected, atol=1e-12)
+
+
+def test_quat_from_matrix_of_many_rotations_in_chunks_equals_each_alone():
+    # more rotations than one pass takes (a crowd's joints), with every one of the four
+    # largest-component cases and a NaN among them
+    rng = np.random.default_rng(7)
+    n = 3 * 8192 + 5
+    m = matrix_from_quat(quat_normalize(rng.normal(size=(n, 4))))
+    m[100] = np.nan
+    many = quat_from_matrix(m)
+    alone = np.concatenate([quat_from_matrix(m[i:i + 1000]) for i in range(0, n, 1000)])
+    assert many.shape == (n, 4)
+    np.testing.assert_array_equal(many, alone)
+    assert np.isnan(many[100]).all() and np.isfinite(np.delete(many, 100, axis=0)).all()
