@@ -1,11 +1,19 @@
 """End-to-end benchmark of the daemon: latency, CPU and bytes per frame.
 
     python benchmarks/serve.py [--clients 1 10 100] [--avatars 8] [--rate 120] [--seconds 8] [--solver natural]
+                               [--solve-on loop|thread] [--probe select|asyncio]
 
 The daemon runs in this process on 127.0.0.1 (a free port); the clients run in a
 separate process (multiprocessing), all on loopback. Scene: N avatars replaying the
 bundled 120 Hz walk recording at different offsets, so they share a skeleton and are
 solved in one batch per tick.
+
+The clients (``--probe``): by default plain sockets in one selector loop, speaking the
+protocol through websockets' sans-I/O client, each message timed when select() reports
+its socket readable. ``asyncio`` uses websockets' asyncio client instead, as an
+application would; one Python process reading 100 of those spends tens of microseconds
+on each message, so the last client of a tick reads it milliseconds after it arrived,
+and that time is the probe's, not the daemon's.
 
 Reported per client count:
 - end-to-end latency, sensor timestamp to client receipt (both on the host's
@@ -22,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import multiprocessing as mp
 import sys
 import time
@@ -50,47 +59,147 @@ WALK = bundled_recordings_dir() / "cmu_131_01_walk_kneel.avrec"
 # --- clients (separate process) --------------------------------------------------------------
 
 
-def _client_process(port: int, n: int, seconds: float, out: mp.Queue) -> None:
+def _client_process(port: int, n: int, seconds: float, out: mp.Queue, probe: str = "select") -> None:
+    """n clients for ``seconds``; puts {lat, bytes, msgs, lost} on ``out``."""
+    run = _select_clients if probe == "select" else _asyncio_clients
+    res = run(port, n, seconds)
+    lat = np.concatenate([np.array(r[0]) for r in res]) if res else np.zeros(0)
+    out.put({"lat": lat, "bytes": sum(r[1] for r in res), "msgs": sum(r[2] for r in res),
+             "lost": sum(r[3] for r in res)})
+
+
+class _Reader:
+    """What one client counts of the frames it reads (receipt times are the caller's)."""
+
+    def __init__(self, decode: bool) -> None:
+        from avatar_server.wire import ClientDecoder
+
+        self.lat: list[float] = []
+        self.nbytes = self.nmsg = self.lost = 0
+        self.last_seq = None
+        self.dec = ClientDecoder() if decode else None  # one client decodes fully; others read headers
+
+    def message(self, data: bytes, now: float, count: bool = True) -> None:
+        """One message received at ``now``; ``count=False`` decodes it without counting it."""
+        from avatar_server.wire import FrameMessage
+
+        m = msgpack.unpackb(data)
+        if m[0] != 1 or not count:
+            if self.dec is not None:
+                self.dec.decode(data)
+            return
+        self.nmsg += 1
+        self.nbytes += len(data)
+        if self.last_seq is not None and m[1] != self.last_seq + 1:
+            self.lost += m[1] - self.last_seq - 1
+        self.last_seq = m[1]
+        for sec in m[3]:
+            self.lat.append(now - sec[3])  # section field 3: t_sensor_s
+        if self.dec is not None:
+            f = self.dec.decode(data)
+            assert isinstance(f, FrameMessage) and not f.resync
+
+    def result(self) -> tuple[list[float], int, int, int]:
+        return self.lat, self.nbytes, self.nmsg, self.lost
+
+
+SETTLE_S = 1.0
+"""The select probe reads this long, uncounted, once all its clients are connected."""
+
+
+def _select_clients(port: int, n: int, seconds: float) -> list[tuple]:
+    """The light probe: plain sockets and websockets' sans-I/O client protocol in one
+    selector loop. A message's receipt time is when select() reported its socket
+    readable, so the latency is the server's and the kernel's, not the time this one
+    process takes to read the other clients' copies of the same tick."""
+    import selectors
+    import socket
+
+    from websockets.client import ClientProtocol
+    from websockets.frames import Opcode
+    from websockets.http11 import Response
+    from websockets.uri import parse_uri
+
+    sel = selectors.DefaultSelector()
+    clients = []
+    for i in range(n):
+        proto = ClientProtocol(parse_uri(f"ws://127.0.0.1:{port}/"), max_size=None)
+        proto.send_request(proto.connect())
+        sock = socket.create_connection(("127.0.0.1", port), timeout=10.0)
+        sock.sendall(b"".join(proto.data_to_send()))
+        while True:  # the opening handshake, blocking
+            data = sock.recv(65536)
+            if not data:
+                raise ConnectionError(f"client {i}: the server closed the connection during the handshake")
+            proto.receive_data(data)
+            events = proto.events_received()
+            if any(isinstance(e, Response) for e in events):
+                break
+        if proto.handshake_exc is not None:
+            raise proto.handshake_exc
+        sock.setblocking(False)
+        reader = _Reader(i == 0)
+        for frame in events[1:]:  # the hello may come in the same read as the handshake's response
+            if frame.opcode is Opcode.BINARY:
+                reader.message(frame.data, 0.0, count=False)
+        clients.append((sock, proto, reader))
+        sel.register(sock, selectors.EVENT_READ, (sock, proto, reader))
+    def read_for(seconds: float, count: bool) -> None:
+        stop_at = time.monotonic() + seconds
+        while (left := stop_at - time.monotonic()) > 0:
+            ready = sel.select(left)
+            now = time.monotonic()
+            for key, _ in ready:
+                sock, proto, reader = key.data
+                data = sock.recv(1 << 20)
+                if not data:
+                    sel.unregister(sock)
+                    continue
+                proto.receive_data(data)
+                for frame in proto.events_received():
+                    if frame.opcode is Opcode.BINARY:
+                        reader.message(frame.data, now, count)
+                pending = proto.data_to_send()  # pongs to the server's pings
+                if pending:
+                    sock.sendall(b"".join(pending))
+
+    # The first clients were not read while the others connected, one after another: read
+    # what piled up meanwhile before counting.
+    read_for(SETTLE_S, count=False)
+    for _, _, reader in clients:
+        reader.last_seq = None
+    read_for(seconds, count=True)
+    for sock, proto, _ in clients:
+        proto.send_close()
+        with contextlib.suppress(OSError):
+            sock.setblocking(True)
+            sock.sendall(b"".join(proto.data_to_send()))
+        sock.close()
+    return [r.result() for _, _, r in clients]
+
+
+def _asyncio_clients(port: int, n: int, seconds: float) -> list[tuple]:
+    """n clients of the websockets asyncio API in one event loop (what an application would
+    write); on one core each message costs tens of microseconds, so with many clients the
+    receipt times include reading the other clients' copies first."""
     from websockets.asyncio.client import connect
 
-    from avatar_server.wire import ClientDecoder, FrameMessage
-
     async def one(i: int, stop_at: float) -> tuple[list[float], int, int, int]:
-        lat, nbytes, nmsg, lost = [], 0, 0, 0
-        dec = ClientDecoder() if i == 0 else None  # decode fully on one client; others read headers
-        last_seq = None
+        reader = _Reader(i == 0)
         async with connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None) as ws:
             while (left := stop_at - time.monotonic()) > 0:
                 try:
                     data = await asyncio.wait_for(ws.recv(), left)
                 except TimeoutError:
                     break
-                now = time.monotonic()
-                m = msgpack.unpackb(data)
-                if m[0] != 1:
-                    if dec is not None:
-                        dec.decode(data)
-                    continue
-                nmsg += 1
-                nbytes += len(data)
-                if last_seq is not None and m[1] != last_seq + 1:
-                    lost += m[1] - last_seq - 1
-                last_seq = m[1]
-                for sec in m[3]:
-                    lat.append(now - sec[3])  # section field 3: t_sensor_s
-                if dec is not None:
-                    f = dec.decode(data)
-                    assert isinstance(f, FrameMessage) and not f.resync
-        return lat, nbytes, nmsg, lost
+                reader.message(data, time.monotonic())
+        return reader.result()
 
     async def main():
         start = time.monotonic()
-        res = await asyncio.gather(*(one(i, start + seconds) for i in range(n)))
-        lat = np.concatenate([np.array(r[0]) for r in res]) if res else np.zeros(0)
-        out.put({"lat": lat, "bytes": sum(r[1] for r in res), "msgs": sum(r[2] for r in res),
-                 "lost": sum(r[3] for r in res)})
+        return await asyncio.gather(*(one(i, start + seconds) for i in range(n)))
 
-    asyncio.run(main())
+    return asyncio.run(main())
 
 
 # --- reference encodings ---------------------------------------------------------------------
@@ -116,7 +225,7 @@ def make_config(n_avatars: int, rate_hz: float, solver: str, solve_on: str = "lo
                   tick=TickConfig(rate_hz=rate_hz, solve_on=solve_on), limits=LimitsConfig(max_clients=1000))
 
 
-async def run_one(cfg: Config, n_clients: int, seconds: float, warmup_s: float = 1.5) -> dict:
+async def run_one(cfg: Config, n_clients: int, seconds: float, warmup_s: float = 1.5, probe: str = "select") -> dict:
     keys, deltas, quats, roots = [], [], [], []
     async with running(cfg) as srv:
         def observe(tick, solved):
@@ -132,7 +241,7 @@ async def run_one(cfg: Config, n_clients: int, seconds: float, warmup_s: float =
         await asyncio.sleep(warmup_s)
         ctx = mp.get_context("spawn")
         q = ctx.Queue()
-        proc = ctx.Process(target=_client_process, args=(srv.port, n_clients, seconds, q))
+        proc = ctx.Process(target=_client_process, args=(srv.port, n_clients, seconds, q, probe))
         m0 = (srv.metrics.ticks, srv.metrics.frames_solved, srv.metrics.solve_s.total, srv.metrics.solve_s.n)
         cpu0, wall0 = time.process_time(), time.monotonic()
         proc.start()
@@ -165,6 +274,8 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=8.0, help="measured seconds per client count")
     p.add_argument("--solver", default="natural")
     p.add_argument("--solve-on", default="loop", choices=("thread", "loop"), help="[tick] solve_on")
+    p.add_argument("--probe", default="select", choices=("select", "asyncio"),
+                   help="clients: plain sockets in a selector loop (default), or websockets' asyncio client")
     args = p.parse_args(argv)
     if max(args.clients) > 500 or args.seconds > 60:
         p.error("bounded: at most 500 clients and 60 s per run")
@@ -172,12 +283,12 @@ def main(argv=None) -> int:
     cfg = replace(cfg, server=replace(cfg.server, log_level="warning"))
     print(f"{args.avatars} avatars ({args.solver}, one batch, solved on the {args.solve_on}), "
           f"tick rate asked {args.rate:g} Hz, "
-          f"{args.seconds:g} s per run, clients in a separate process, loopback\n")
+          f"{args.seconds:g} s per run, clients ({args.probe} probe) in a separate process, loopback\n")
     print(f"{'clients':>7} {'p50 ms':>8} {'p99 ms':>8} {'ticks/s':>8} {'lost':>6} {'drops':>6} "
           f"{'cpu ms/avatar-frame':>20} {'solve ms/tick':>14}")
     rows = []
     for n in args.clients:
-        r = asyncio.run(run_one(cfg, n, args.seconds))
+        r = asyncio.run(run_one(cfg, n, args.seconds, probe=args.probe))
         rows.append(r)
         print(f"{r['clients']:>7} {r['p50_ms']:8.1f} {r['p99_ms']:8.1f} {r['tick_hz']:8.1f} {r['lost']:>6} "
               f"{r['drops']:>6} {r['cpu_ms_per_avatar_frame']:20.2f} {r['solve_ms_per_tick']:14.1f}")
