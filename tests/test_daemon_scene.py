@@ -305,3 +305,26 @@ def test_metrics_render_prometheus_text():
     assert 'avatar_server_latency_seconds_bucket{le="0.004"} 1' in text
     assert 'avatar_server_latency_seconds_bucket{le="+Inf"} 2' in text
     assert "# TYPE avatar_server_solve_seconds histogram" in text
+
+
+def test_latest_input_holds_the_last_finite_sample_and_marks_bad_ones_invalid():
+    from avatar_server.daemon.scene import LatestInput
+    from avatar_server.sensors import SensorSample
+
+    li = LatestInput()
+    good = SensorSample(Role.HEAD, np.array([0.0, 1.7, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]), 1.0)
+    li.update(good)
+    assert li.valid[Role.HEAD] and li.seen[Role.HEAD] and li.fresh
+    for k, bad in enumerate(([np.nan, 1.7, 0.0], [0.0, np.inf, 0.0])):
+        li.update(SensorSample(Role.HEAD, np.array(bad), np.array([1.0, 0.0, 0.0, 0.0]), 2.0 + k))
+        assert not li.valid[Role.HEAD] and li.t_s[Role.HEAD] == 2.0 + k
+        np.testing.assert_array_equal(li.position_m[Role.HEAD], [0.0, 1.7, 0.0])  # held, not overwritten
+    li.update(SensorSample(Role.HEAD, np.array([0.0, 1.6, 0.0]), np.array([np.nan, 0.0, 0.0, 0.0]), 4.0))
+    assert not li.valid[Role.HEAD]
+    li.update(SensorSample(Role.HEAD, np.array([0.0, 1.6, 0.1]), np.array([1.0, 0.0, 0.0, 0.0]), 3.5))
+    assert not li.valid[Role.HEAD] and li.t_s[Role.HEAD] == 4.0  # an older sample is ignored
+    li.update(SensorSample(Role.HEAD, np.array([0.0, 1.6, 0.1]), np.array([1.0, 0.0, 0.0, 0.0]), 5.0, valid=False))
+    assert not li.valid[Role.HEAD]
+    li.update(SensorSample(Role.HEAD, np.array([0.0, 1.5, 0.1]), np.array([1.0, 0.0, 0.0, 0.0]), 6.0))
+    assert li.valid[Role.HEAD]
+    np.testing.assert_array_equal(li.position_m[Role.HEAD], [0.0, 1.5, 0.1])

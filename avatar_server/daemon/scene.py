@@ -11,6 +11,7 @@ across ticks.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -59,7 +60,9 @@ class LatestInput:
         if s.t_s < self.t_s[r]:
             return  # an older sample than the one held: keep the newer
         self.t_s[r] = s.t_s
-        good = bool(s.valid) and np.isfinite(s.position_m).all() and np.isfinite(s.orientation_wxyz).all()
+        # (on a few floats math.isfinite is several times faster than np.isfinite)
+        good = (bool(s.valid) and all(map(math.isfinite, np.ravel(s.position_m).tolist()))
+                and all(map(math.isfinite, np.ravel(s.orientation_wxyz).tolist())))
         self.valid[r] = good
         if good:
             self.position_m[r] = s.position_m

@@ -177,7 +177,12 @@ class ReplayCursor:
         self.data, self.rate, self.loop = data, _check_rate(rate), bool(loop)
         a = data.arrays
         self._rel = a.t_s - a.t_s[0]  # (N,) seconds into the data
+        self._rel_list = self._rel.tolist()
+        # per-sample fields as Python values, once: reading numpy scalars costs per sample
         self._roles = [Role(r) for r in a.role.tolist()]
+        self._valid = [bool(v) for v in a.valid.tolist()]
+        self._grip = [None if g != g else float(g) for g in a.grip.tolist()]
+        self._sensor_id = [int(i) for i in a.sensor_id.tolist()]
         self.paused = False
         self.emitted = 0
         self.wraps = 0
@@ -206,7 +211,7 @@ class ReplayCursor:
         return p % self.duration_s if self.loop else min(max(p, 0.0), self.duration_s)
 
     def _host_time(self, lap: int, i: int) -> float:
-        p = lap * self.data.period_s + self._rel[i]
+        p = lap * self.data.period_s + self._rel_list[i]
         return self._anchor_host + (p - self._anchor_pos) / self.rate
 
     def next_due_s(self) -> float | None:
@@ -253,9 +258,8 @@ class ReplayCursor:
             i = self._i
             if i == 0 and self._lap > 0:
                 self.wraps += 1  # the first sample of a new pass: the replay has started over
-            g = a.grip[i]
             out.append(SensorSample(self._roles[i], a.position_m[i].copy(), a.orientation_wxyz[i].copy(), due,
-                                    bool(a.valid[i]), None if g != g else float(g), int(a.sensor_id[i])))
+                                    self._valid[i], self._grip[i], self._sensor_id[i]))
             raws.append(raw[i])
             self._i += 1
         self.emitted += len(out)
