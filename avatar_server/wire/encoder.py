@@ -2,9 +2,14 @@
 
 :class:`BatchEncoder` keeps each avatar's stream state in arrays (the reconstruction a
 client holds, the frame numbers, the last ``history`` frames) and encodes all avatars
-of a tick at once: the lattice walk runs parents before children one tree level at a
-time over every (avatar, joint) of that level, the delta selection and the bit packing
-are numpy over all avatars, and only the section headers are written per avatar.
+of a tick at once: the delta selection and the bit packing are numpy over all avatars,
+and only the section headers are written per avatar. The lattice walk (parents before
+children) runs one of three ways, by the number of avatars in the call: one avatar at a
+time in plain floats (:func:`_quantize_one`; for a few, numpy's per-call cost would
+dominate), one tree level at a time over every (avatar, joint) of the level with the
+level's world errors first computed as if every joint kept its value (:class:`_Walk`), or
+for many avatars level by level on the state arrays themselves, the quaternion products
+component by component (:func:`_walk_wide`: fewer bytes moved).
 :class:`StreamEncoder` is the one-avatar face of it.
 
 The output is byte for byte what the original one-joint-at-a-time encoder gives
@@ -17,6 +22,7 @@ Quaternions are (w, x, y, z); times in seconds; positions in metres.
 from __future__ import annotations
 
 import math
+import struct
 
 import msgpack
 import numpy as np
@@ -24,7 +30,7 @@ import numpy as np
 from ..transforms import quat_from_matrix
 from .codec import ABSOLUTE_CODE, _ages, _flags, pack_section
 from .messages import AGE_UNKNOWN_MS, N_SENSORS, AvatarFrame
-from .quantize import INV_SQRT2, QMUL_INDEX, QMUL_SIGN, Quantization, pack_row_words, snap, snap_columns
+from .quantize import INV_SQRT2, QMUL_INDEX, QMUL_SIGN, Quantization, pack_row_words
 from .sections import HEADER_WIDTH, place_headers, section_headers
 
 DEFAULT_MAX_ERROR_M = 1e-3
@@ -33,9 +39,12 @@ DEFAULT_MAX_ERROR_M = 1e-3
 DEFAULT_HISTORY = 32
 """Frames an avatar's stream remembers, so a client that missed frames can get a delta from its last one."""
 
-WALK_MIN_AVATARS = 14
-"""From this many avatars in one call the lattice walk runs on arrays, one tree level at a time;
-below it one avatar at a time in plain floats (the packing is on arrays either way)."""
+WALK_MIN_AVATARS = 8
+"""From this many avatars in one call the lattice walk runs on arrays, one tree level at a time
+(:class:`_Walk`, then from SPECULATE_AVATARS :func:`_walk_wide`); below it one avatar at a time
+in plain floats (the packing is on arrays either way). At B = 8 10.6 M instructions per tick vs
+11.9 M one at a time (wall time about equal: numpy's calls run fewer instructions per cycle); at
+B = 6 9.4 vs 9.3 M."""
 
 SECTIONS_MIN_AVATARS = 320
 """From this many avatars in one call the section headers are written on arrays
@@ -44,6 +53,7 @@ instructions up to about 350 avatars: 31.0 vs 32.9 M per tick at B = 100, 156.3 
 
 _GAP_WORDS = (HEADER_WIDTH + 7) // 8  # room for a section header before each blob in a tick's buffer
 
+_WALKS_KEPT = 4  # _Walk objects kept, for the last batch sizes
 _MASK_CHUNK = 60  # delta mask bits per packed field
 _NO_FRAME = np.iinfo(np.int64).min  # an empty history slot
 _VALID_BITS = 1 << np.arange(3, 3 + N_SENSORS, dtype=np.int64)  # flags bits 3-6: sensor 0-3 valid
@@ -57,6 +67,13 @@ def _rows(v, n: int, width: int | None = None) -> list:
     a = np.asarray(v)
     shape = (n,) if width is None else (n, width)
     return np.broadcast_to(a, shape).tolist() if a.shape != shape else a.tolist()
+
+
+def _shaped(v, shape: tuple, dtype=None) -> np.ndarray:
+    """A per-avatar argument as an array of ``shape`` (one value given for all is broadcast; only
+    then np.broadcast_to, which costs several microseconds a call)."""
+    a = np.asarray(v, dtype=dtype)
+    return a if a.shape == shape else np.broadcast_to(a, shape)
 
 
 class Section:
@@ -158,13 +175,14 @@ class _Layout:
         self.pos = np.empty(n, dtype=np.int64)  # joint -> walk position
         self.pos[self.order] = np.arange(n)
         self.pos_list = self.pos.tolist()
+        self.order_list = self.order.tolist()
         has_child = [False] * n
         for p in parents:
             if p >= 0:
                 has_child[p] = True
         # the tree in walk order, for the one-avatar walk
-        self.walk_parents = [int(self.pos[parents[j]]) if parents[j] >= 0 else -1 for j in self.order.tolist()]
         self.walk_has_child = [has_child[j] for j in self.order.tolist()]
+        self.walk_parents = [int(self.pos[parents[j]]) if parents[j] >= 0 else -1 for j in self.order.tolist()]
         # (start, stop, parents' walk positions (a slice when contiguous, None for roots), any child)
         self.blocks: list[tuple[int, int, slice | np.ndarray | None, bool]] = []
         start = 0
@@ -179,6 +197,11 @@ class _Layout:
             self.blocks.append((start, stop, par, any(self.walk_has_child[start:stop])))
             start = stop
         self.step, self.vm, self.bits = q_.step, q_.v_max, q_.rot_bits
+        self.snap = _scalar_snap(q_.step, q_.v_max, q_.rot_bits)
+        # for lattice index k, each component's weight in the point value: 0 for k's own, else 2 ** 2b,
+        # 2 ** b, 1 for the other three in order
+        self.field_weight = np.array([[0 if i == k else 1 << (2 - (i - (i > k))) * q_.rot_bits for i in range(4)]
+                                      for k in range(4)], dtype=np.int64)
         self.key_width = kw = 2 + 3 * q_.rot_bits
         # keyframe blobs as 64-bit words: word i ORs fields key_field[i, s] (n = none) shifted right by
         # key_right[i, s], then left by key_left[i, s] (bits MSB first, as BitWriter writes them)
@@ -217,11 +240,6 @@ class _Layout:
         b, vm = self.bits, self.vm
         return (p[0] << 3 * b) | ((p[1] + vm) << 2 * b) | ((p[2] + vm) << b) | (p[3] + vm)
 
-    def values_of(self, k: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """:meth:`value` of points given as (m,) indices k and (3, m) components v."""
-        b, vm = self.bits, self.vm
-        return (k << 3 * b) | ((v[0] + vm) << 2 * b) | ((v[1] + vm) << b) | (v[2] + vm)
-
     def values(self, pts: np.ndarray) -> np.ndarray:
         """:meth:`value` of (m, 4) points."""
         b, vm = self.bits, self.vm
@@ -232,110 +250,268 @@ _TERMS = QMUL_INDEX.T.ravel()
 _TERM_SIGN = QMUL_SIGN.T[:, :, None]
 
 
-def _expand(q: np.ndarray) -> np.ndarray:
+def _expand(q: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """(n, 4, B) -> (n, 4, 4, B) [joint, term, output, avatar]: the second factor of conj(a) * b,
     so that conj(a) * b = add.reduce(a[:, :, None] * _expand(b), axis=1) in the scalar formula's order."""
-    x = np.take(q, _TERMS, axis=1).reshape(q.shape[0], 4, 4, q.shape[2])
+    n, _, nb = q.shape
+    x = np.take(q, _TERMS, axis=1, out=None if out is None else out.reshape(n, 16, nb)).reshape(n, 4, 4, nb)
     x *= _TERM_SIGN
     return x
 
 
-SCALAR_SNAPS = 8
-"""Fewer joints than this to snap in a tree level are snapped one by one in plain floats."""
+SCALAR_SNAPS = 16
+"""Fewer joints than this to snap in a tree level of :class:`_Walk` are snapped one by one in plain
+floats (at B = 8: 10.6 M instructions per tick, 11.9 M with 8, 10.8 M with 32)."""
+
+SPECULATE_AVATARS = 64
+"""Below this many avatars in one array walk (:class:`_Walk`) each level's world errors are
+computed as if every joint kept its value (the keep test's dot product is their w) and fixed
+where one is snapped (fewer numpy calls); from it :func:`_walk_wide` computes the dot products
+alone first and the errors after the snaps, on the state arrays (fewer operations and copies)."""
 
 
-def _walk(lay: _Layout, lq: np.ndarray, quats: np.ndarray, vals: np.ndarray, cos_half: np.ndarray) -> None:
-    """The lattice walk of :func:`_quantize_one` for many avatars at once, one tree level per step.
+def _floats(x: list[float]) -> np.ndarray:
+    """A list of floats as a float64 array (struct reads each with PyFloat_AsDouble: a few times
+    fewer instructions than numpy's or array's conversion of a list)."""
+    return np.frombuffer(struct.pack(f"{len(x)}d", *x))
 
-    lq: (J, 4, B) local quaternions; quats (J, 4, B) and vals (J, B): the kept quaternions and
-    point values (:meth:`_Layout.value`; 0 and -1 for an avatar without a reconstruction),
-    replaced in place by the new ones (a level's kept values are read before it is written);
-    all in walk order. cos_half: (B,).
+
+class _Walk:
+    """The lattice walk of :func:`_quantize_one` for B avatars at once (fewer than
+    SPECULATE_AVATARS), one tree level per step, with its arrays made once for that B (and each
+    level's views of them).
+
+    Per level: T = conj(E_p) * L for every (joint, avatar) of the level, then E = conj(T) * R as
+    if every joint kept its R (its w is the keep test's dot), then the snaps: one by one in
+    plain floats when few (their E put in place), else on arrays (and the level's E again).
     """
-    prev_q, prev_v = quats, vals
-    step, vm, shift = lay.step, lay.vm, 3 * lay.bits
-    err = np.empty(lq.shape)
-    for a, z, par, need_err in lay.blocks:
-        if par is None:
-            t = lq[a:z]
-        else:  # T = conj(E_p) * L, the second factor expanded one level at a time (a few numpy calls)
-            t = np.add.reduce(err[par][:, :, None] * _expand(lq[a:z]), axis=1)
-        d = np.add.reduce(t * prev_q[a:z], axis=1)
-        ji, bi = np.nonzero(np.abs(d, out=d) < cos_half)
-        m = len(ji)
-        if m:
-            jw = ji + a
-            pk = prev_v[jw, bi] >> shift
-            if m < SCALAR_SNAPS:
-                got = [snap(q, step, vm, k) for q, k in zip(t[ji, :, bi].tolist(), pk.tolist(), strict=True)]
-                vals[jw, bi] = [lay.value(p) for p, _ in got]
-                quats[jw, :, bi] = [q for _, q in got]
+
+    def __init__(self, lay: _Layout, nb: int) -> None:
+        self.lay, self.nb = lay, nb
+        n = len(lay.order)
+        self.lq = np.empty((n, 4, nb))  # walk order
+        self.lx = np.empty((n, 4, 4, nb))
+        self.rx = np.empty((n, 4, 4, nb))
+        self.err = err = np.empty((n, 4, nb))
+        self.t = t = np.empty((n, 4, nb))
+        widest = max(z - a for a, z, _, _ in lay.blocks)
+        prod = np.empty((widest, 4, 4, nb))
+        absd = np.empty((widest, nb))
+        mask = np.empty((widest, nb), dtype=bool)
+        self.levels = []
+        for a, z, par, _ in lay.blocks:
+            w = z - a
+            if par is None:
+                ep, tv, take = None, self.lq[a:z], None
             else:
-                k, v, qs = snap_columns(t.transpose(1, 0, 2)[:, ji, bi], pk, step, vm)
-                vals[jw, bi] = lay.values_of(k, v)
+                take = par if isinstance(par, np.ndarray) else None
+                ep = err[par] if take is None else np.empty((w, 4, nb))
+                tv = t[a:z]
+            e = err[a:z]
+            self.levels.append((a, w, take, ep if ep is None else ep[:, :, None], ep, self.lx[a:z], self.rx[a:z],
+                                tv, tv[:, :, None], e, e[:, 0], prod[:w], absd[:w], mask[:w]))
+
+    def run(self, lq: np.ndarray, quats: np.ndarray, vals: np.ndarray, cos_half: np.ndarray) -> None:
+        """lq: (B, J, 4) local quaternions (wire order); quats (J, 4, B) and vals (J, B): the kept
+        quaternions and point values (:meth:`_Layout.value`; anything for an avatar without a
+        reconstruction, but vals -1), replaced in place by the new ones, walk order. cos_half: (B,),
+        inf for an avatar without a reconstruction (nothing passes the keep test)."""
+        lay = self.lay
+        shift, snap = 3 * lay.bits, lay.snap
+        np.take(lq.transpose(1, 2, 0), lay.order, axis=0, out=self.lq)
+        _expand(self.lq, self.lx)  # the second factor of T = conj(E_p) * L, every joint at once
+        _expand(quats, self.rx)  # ... and of E = conj(T) * R for the kept R
+        prev_v = vals.tolist()
+        err = self.err
+        at_j: list[np.ndarray] = []  # the scalar snaps' walk positions and avatars, by level
+        at_b: list[np.ndarray] = []
+        new_v: list[float] = []  # ... and their values and quaternions, written once at the end
+        new_q: list[float] = []
+        for a, w, take, ep3, ep, lx, rx, t, t3, e, d, prod, absd, mask in self.levels:
+            if ep is not None:  # T = conj(E_p) * L
+                if take is not None:
+                    np.take(err, take, axis=0, out=ep)
+                np.multiply(ep3, lx, out=prod)
+                np.add.reduce(prod, axis=1, out=t)
+            np.multiply(t3, rx, out=prod)  # E as if all were kept
+            np.add.reduce(prod, axis=1, out=e)
+            ji, bi = np.less(np.abs(d, out=absd), cos_half, out=mask).nonzero()
+            m = len(ji)
+            if m >= SCALAR_SNAPS:
+                jw = ji + a
+                vals[jw, bi], qs = _snap_dense(lay, t.transpose(1, 0, 2)[:, ji, bi], vals[jw, bi] >> shift)
                 quats[jw, :, bi] = qs.T
-        if need_err:  # E = conj(T) * R
-            np.add.reduce(t[:, :, None] * _expand(quats[a:z]), axis=1, out=err[a:z])
+                np.multiply(t3, _expand(quats[a:a + w]), out=prod)  # E = conj(T) * R
+                np.add.reduce(prod, axis=1, out=e)
+            elif m:  # snapped in plain floats, their E put in place
+                jw = ji + a
+                errs: list[float] = []
+                for (tw, tx, ty, tz), j, b in zip(t[ji, :, bi].tolist(), jw.tolist(), bi.tolist(), strict=True):
+                    v, r, ej = snap(tw, tx, ty, tz, prev_v[j][b] >> shift)
+                    new_v.append(v)
+                    new_q += r
+                    errs += ej
+                e[ji, :, bi] = _floats(errs).reshape(m, 4)
+                at_j.append(jw)
+                at_b.append(bi)
+        if at_j:
+            jw, bi = np.concatenate(at_j), np.concatenate(at_b)
+            vals[jw, bi] = _floats(new_v)  # integral floats, exact
+            quats[jw, :, bi] = _floats(new_q).reshape(len(jw), 4)
 
 
-def _quantize_one(lay: _Layout, lq: list, prev_v: list | None, prev_q: list | None,
-                  cos_half: float) -> tuple[list, list]:
-    """New point values (:meth:`_Layout.value`) and quaternions of one avatar, in walk order
-    (parents before children; lists of J, quaternions as 4 floats).
+def _conj_mul(a, b, out, tmp: np.ndarray) -> None:
+    """out = conj(a) * b for quaternions given as their 4 component arrays (w, x, y, z; any
+    sequences of 4 arrays of one shape; tmp: a scratch array of that shape): the scalar
+    formula's products and sums in its order, one numpy call each (so the same bits, with
+    no (..., 4, 4) temporaries: fewer bytes moved for many avatars)."""
+    a0, a1, a2, a3 = a
+    b0, b1, b2, b3 = b
+    o0, o1, o2, o3 = out
+    mul, add, sub = np.multiply, np.add, np.subtract
+    mul(a0, b0, out=o0)  # w = a0 b0 + a1 b1 + a2 b2 + a3 b3
+    add(o0, mul(a1, b1, out=tmp), out=o0)
+    add(o0, mul(a2, b2, out=tmp), out=o0)
+    add(o0, mul(a3, b3, out=tmp), out=o0)
+    mul(a0, b1, out=o1)  # x = a0 b1 - a1 b0 - a2 b3 + a3 b2
+    sub(o1, mul(a1, b0, out=tmp), out=o1)
+    sub(o1, mul(a2, b3, out=tmp), out=o1)
+    add(o1, mul(a3, b2, out=tmp), out=o1)
+    mul(a0, b2, out=o2)  # y = a0 b2 + a1 b3 - a2 b0 - a3 b1
+    add(o2, mul(a1, b3, out=tmp), out=o2)
+    sub(o2, mul(a2, b0, out=tmp), out=o2)
+    sub(o2, mul(a3, b1, out=tmp), out=o2)
+    mul(a0, b3, out=o3)  # z = a0 b3 - a1 b2 + a2 b1 - a3 b0
+    sub(o3, mul(a1, b2, out=tmp), out=o3)
+    add(o3, mul(a2, b1, out=tmp), out=o3)
+    sub(o3, mul(a3, b0, out=tmp), out=o3)
 
-    For joint j with parent p, E_p = W_p^-1 * What_p is the parent's world error; the
-    target T_j = E_p^-1 * L_j makes What_j = W_j exactly; a kept value R gives
-    E_j = T_j^-1 * R (quaternions (w, x, y, z)).
+
+def _snap_dense(lay: _Layout, q: np.ndarray, prev_k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`.quantize.snap` of each column of (4, m) quaternions with (m,) previous indices
+    (-1: none) -> ((m,) point values (:meth:`_Layout.value`), (4, m) unit quaternions), bit for bit.
+
+    All four components are rounded (the index's own is then replaced by the recomputed one):
+    no gathers of the other three. Its square is zeroed before the sum of squares, which adds
+    the other three in order as snap does (x + 0 is x).
     """
-    step, vm, shift, s2, s1 = lay.step, lay.vm, 3 * lay.bits, 2 * lay.bits, lay.bits
-    pos_inv, neg_inv = 1.0 / step, -1.0 / step  # (+-1.0) / step, as snap divides
-    parents, has_child = lay.walk_parents, lay.walk_has_child
-    n = len(parents)
-    vals: list = [0] * n
-    quats: list = [None] * n
-    err: list = [None] * n
-    for j in range(n):
-        lw, lx, ly, lz = lq[j]
-        p = parents[j]
-        if p < 0:
-            tw, tx, ty, tz = lw, lx, ly, lz
-        else:  # T = conj(E_p) * L
-            ew, ex, ey, ez = err[p]
-            tw = ew * lw + ex * lx + ey * ly + ez * lz
-            tx = ew * lx - ex * lw - ey * lz + ez * ly
-            ty = ew * ly + ex * lz - ey * lw - ez * lx
-            tz = ew * lz - ex * ly + ey * lx - ez * lw
-        k = -1
-        if prev_q is not None:
-            rw, rx, ry, rz = r = prev_q[j]
-            dot = tw * rw + tx * rx + ty * ry + tz * rz  # also E's w below
-            if abs(dot) >= cos_half:
-                vals[j], quats[j] = prev_v[j], r
-                if has_child[j]:
-                    err[j] = (dot, tw * rx - tx * rw - ty * rz + tz * ry,
-                              tw * ry + tx * rz - ty * rw - tz * rx, tw * rz - tx * ry + ty * rx - tz * rw)
-                continue
-            k = prev_v[j] >> shift
-        # snap: quantize.snap inline (the same operations, without the generic loops)
-        a = (abs(tw), abs(tx), abs(ty), abs(tz))
-        if (k < 0 or a[k] < 0.5 or (k != 0 and a[0] > INV_SQRT2) or (k != 1 and a[1] > INV_SQRT2)
-                or (k != 2 and a[2] > INV_SQRT2) or (k != 3 and a[3] > INV_SQRT2)):
-            k = a.index(max(a))
-        if k == 0:
-            neg, o0, o1, o2 = tw < 0, tx, ty, tz
-        elif k == 1:
-            neg, o0, o1, o2 = tx < 0, tw, ty, tz
-        elif k == 2:
-            neg, o0, o1, o2 = ty < 0, tw, tx, tz
+    step, vm, bits = lay.step, lay.vm, lay.bits
+    q = np.ascontiguousarray(q)  # (and so every array below: their flat views are views)
+    m = q.shape[1]
+    col = np.arange(m)  # (flat indices into (4, m): component * m + col; cheaper than 2-D ones)
+    a = np.abs(q)
+    k = a.argmax(axis=0)  # the first largest, as list.index(max(...))
+    pk = prev_k & 3  # (-1 -> 3, not kept below)
+    a_pk = a.take(pk * m + col)
+    # keep the previous index while |q_pk| >= 1/2 and none of the other three is above 1/sqrt(2)
+    others_above = np.add.reduce(a > INV_SQRT2, axis=0) - (a_pk > INV_SQRT2)
+    k = np.where((prev_k >= 0) & (a_pk >= 0.5) & (others_above == 0), pk, k)
+    at_k = k * m + col
+    v = q * np.where(q.take(at_k) < 0.0, -1.0 / step, 1.0 / step)
+    np.rint(v, out=v)  # round half to even, like round()
+    np.minimum(np.maximum(v, -vm, out=v), vm, out=v)
+    r = v * step
+    sq = r * r
+    sq.reshape(-1)[at_k] = 0.0
+    add_rows = np.add.reduce  # over axis 0: the rows added one after another, in order
+    r.reshape(-1)[at_k] = np.sqrt(np.maximum(0.0, 1.0 - add_rows(sq, axis=0)))
+    r /= np.sqrt(add_rows(np.multiply(r, r, out=sq), axis=0))
+    # k << 3b | the other three (+ V) at 2b, b, 0
+    fields = ((v.astype(np.int64) + vm) * lay.field_weight.take(k, axis=0).T).sum(axis=0)
+    return fields + (k << 3 * bits), r
+
+
+def _walk_wide(lay: _Layout, lq: np.ndarray, quats: np.ndarray, vals: np.ndarray, cols: np.ndarray,
+               sel, cos_half: np.ndarray) -> None:
+    """The lattice walk of :func:`_quantize_one` for many avatars at once, one tree level per step,
+    on the encoder's state arrays themselves.
+
+    lq: (B, J, 4) unit local quaternions, wire order; quats (J, 4, C) and vals (J, C): the
+    state arrays (contiguous, walk order; -1 values for an avatar without a reconstruction),
+    updated in place in the avatars' columns ``cols`` (B,) (``sel``: the same as a slice or
+    index array); cos_half: (B,), inf for an avatar without a reconstruction.
+
+    Per level: T = conj(E_p) * L, the keep test, the snaps on arrays (gathered by flat index),
+    E = conj(T) * R; quaternion products component by component (:func:`_conj_mul`).
+    """
+    nb, n, cap, shift = len(cols), vals.shape[0], vals.shape[1], 3 * lay.bits
+    lqw = lq.transpose(2, 1, 0).take(lay.order, axis=1)  # (4, J, B) walk order
+    err = np.empty((4, n, nb))
+    widest = max(z - a for a, z, _, _ in lay.blocks)
+    tmp_all = np.empty((widest, nb))
+    v_flat, q_flat = vals.reshape(-1), quats.reshape(-1)
+    comp = (cap * np.arange(4))[:, None]  # a component's offset in quats' flat index
+    for a, z, par, need_err in lay.blocks:
+        w = z - a
+        tmp = tmp_all[:w]
+        r = quats[a:z, :, sel]
+        if par is None:
+            t = lqw[:, a:z]
         else:
-            neg, o0, o1, o2 = tz < 0, tw, tx, ty
+            t = np.empty((4, w, nb))
+            _conj_mul(err[:, par], lqw[:, a:z], t, tmp)
+        d = np.add.reduce(t * r.transpose(1, 0, 2), axis=0)  # the keep test's dot, components in order
+        at = np.flatnonzero(np.abs(d, out=d) < cos_half)
+        if len(at):
+            ji, bi = np.divmod(at, nb)
+            flat = (ji + a) * cap + cols[bi]  # in vals; in quats: ((j * 4 + c) * cap + col)
+            values, new = _snap_dense(lay, t.reshape(4, -1)[:, at], v_flat[flat] >> shift)
+            v_flat[flat] = values
+            q_flat[(ji + a) * (4 * cap) + cols[bi] + comp] = new
+            if not isinstance(sel, slice):  # r was a copy
+                r = quats[a:z, :, sel]
+        if need_err:
+            _conj_mul(t, r.transpose(1, 0, 2), err[:, a:z], tmp)
+
+
+_ROUND = 1.5 * 2.0 ** 52
+"""(x + _ROUND) - _ROUND is x rounded half to even, as round(x), for |x| < 2**51: the sum has no
+fraction bits left (kept here as a float, so no int is made until the point value)."""
+
+
+def _scalar_snap(step: float, vm: int, bits: int):
+    """:func:`.quantize.snap` of one target in plain floats, with the rest of a joint's step of
+    the walk: ``snap(tw, tx, ty, tz, k) -> (value, R, E)`` for a target quaternion T (w, x, y, z)
+    and the kept index k (-1: none): the point value (:meth:`_Layout.value`, as an integral
+    float), its unit quaternion R and the joint's world error E = conj(T) * R (4-tuples).
+
+    The same floating-point operations as ``snap`` and the walks (so the same bits); a
+    closure over the lattice constants, so that a call reads them as local variables.
+    """
+    pos_inv, neg_inv = 1.0 / step, -1.0 / step  # (+-1.0) / step, as snap divides
+    vmf, nvm, edge, rnd = float(vm), -float(vm), INV_SQRT2, _ROUND
+    s2, s1 = float(1 << 2 * bits), float(1 << bits)
+    base = [float((k << 3 * bits) + vm * ((1 << 2 * bits) + (1 << bits) + 1)) for k in range(4)]  # k, each v + V
+
+    def snap(tw: float, tx: float, ty: float, tz: float, k: int) -> tuple[float, tuple, tuple]:
+        aw, ax, ay, az = abs(tw), abs(tx), abs(ty), abs(tz)
+        # keep k while |T_k| >= 1/2 and no other component is above 1/sqrt(2), else the first largest
+        if not (k == 0 and aw >= 0.5 and ax <= edge and ay <= edge and az <= edge
+                or k == 1 and ax >= 0.5 and aw <= edge and ay <= edge and az <= edge
+                or k == 2 and ay >= 0.5 and aw <= edge and ax <= edge and az <= edge
+                or k == 3 and az >= 0.5 and aw <= edge and ax <= edge and ay <= edge):
+            if aw >= ax and aw >= ay and aw >= az:
+                k = 0
+            elif ax >= ay and ax >= az:
+                k = 1
+            else:
+                k = 2 if ay >= az else 3
+        if k == 0:
+            neg, o0, o1, o2 = tw < 0.0, tx, ty, tz
+        elif k == 1:
+            neg, o0, o1, o2 = tx < 0.0, tw, ty, tz
+        elif k == 2:
+            neg, o0, o1, o2 = ty < 0.0, tw, tx, tz
+        else:
+            neg, o0, o1, o2 = tz < 0.0, tw, tx, ty
         inv = neg_inv if neg else pos_inv
-        v0, v1, v2 = round(o0 * inv), round(o1 * inv), round(o2 * inv)
-        v0 = vm if v0 > vm else -vm if v0 < -vm else v0
-        v1 = vm if v1 > vm else -vm if v1 < -vm else v1
-        v2 = vm if v2 > vm else -vm if v2 < -vm else v2
+        v0, v1, v2 = o0 * inv + rnd - rnd, o1 * inv + rnd - rnd, o2 * inv + rnd - rnd
+        v0 = vmf if v0 > vmf else nvm if v0 < nvm else v0
+        v1 = vmf if v1 > vmf else nvm if v1 < nvm else v1
+        v2 = vmf if v2 > vmf else nvm if v2 < nvm else v2
         c0, c1, c2 = v0 * step, v1 * step, v2 * step
-        big = math.sqrt(max(0.0, 1.0 - (c0 * c0 + c1 * c1 + c2 * c2)))
+        big = 1.0 - (c0 * c0 + c1 * c1 + c2 * c2)
+        big = math.sqrt(big) if big > 0.0 else 0.0  # sqrt(max(0.0, big))
         if k == 0:
             q0, q1, q2, q3 = big, c0, c1, c2
         elif k == 1:
@@ -346,11 +522,56 @@ def _quantize_one(lay: _Layout, lq: list, prev_v: list | None, prev_q: list | No
             q0, q1, q2, q3 = c0, c1, c2, big
         norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
         rw, rx, ry, rz = r = (q0 / norm, q1 / norm, q2 / norm, q3 / norm)
-        vals[j], quats[j] = (k << shift) | ((v0 + vm) << s2) | ((v1 + vm) << s1) | (v2 + vm), r
-        if has_child[j]:  # E = conj(T) * R
-            err[j] = (tw * rw + tx * rx + ty * ry + tz * rz, tw * rx - tx * rw - ty * rz + tz * ry,
-                      tw * ry + tx * rz - ty * rw - tz * rx, tw * rz - tx * ry + ty * rx - tz * rw)
-    return vals, quats
+        return (base[k] + v0 * s2 + v1 * s1 + v2, r,
+                (tw * rw + tx * rx + ty * ry + tz * rz, tw * rx - tx * rw - ty * rz + tz * ry,
+                 tw * ry + tx * rz - ty * rw - tz * rx, tw * rz - tx * ry + ty * rx - tz * rw))
+
+    return snap
+
+
+def _quantize_one(lay: _Layout, lq: list, prev_v: list | None, prev_q: list | None,
+                  cos_half: float) -> tuple[list, list, list]:
+    """New point values (:meth:`_Layout.value`) and quaternions of one avatar, in walk order
+    (parents before children; lists of J, quaternions as 4 floats), and the walk positions
+    snapped (in order; only these can have a new value). lq: J unit local quaternions in wire
+    order; prev_v, prev_q: the reconstruction (walk order), None for none.
+
+    For joint j with parent p, E_p = W_p^-1 * What_p is the parent's world error; the
+    target T_j = E_p^-1 * L_j makes What_j = W_j exactly; a kept value R gives
+    E_j = T_j^-1 * R (quaternions (w, x, y, z)).
+    """
+    snap, shift = lay.snap, 3 * lay.bits
+    n = len(lq)
+    if prev_q is None:  # nothing to keep: every joint snapped from scratch
+        prev_v, prev_q, cos_half = [-1] * n, [(0.0, 0.0, 0.0, 0.0)] * n, math.inf
+    vals, quats = list(prev_v), list(prev_q)  # kept joints keep theirs
+    err: list = []  # E of each joint so far (None for a kept leaf: no child reads it)
+    append = err.append
+    snapped: list[int] = []
+    j = 0
+    for (lw, lx, ly, lz), p, (rw, rx, ry, rz), has_child in zip(map(lq.__getitem__, lay.order_list), lay.walk_parents,
+                                                                prev_q, lay.walk_has_child, strict=True):
+        if p < 0:
+            tw, tx, ty, tz = lw, lx, ly, lz
+        else:  # T = conj(E_p) * L
+            ew, ex, ey, ez = err[p]
+            tw = ew * lw + ex * lx + ey * ly + ez * lz
+            tx = ew * lx - ex * lw - ey * lz + ez * ly
+            ty = ew * ly + ex * lz - ey * lw - ez * lx
+            tz = ew * lz - ex * ly + ey * lx - ez * lw
+        dot = tw * rw + tx * rx + ty * ry + tz * rz  # also E's w when kept
+        if abs(dot) < cos_half:
+            v, quats[j], e = snap(tw, tx, ty, tz, vals[j] >> shift)
+            vals[j] = int(v)
+            append(e)
+            snapped.append(j)
+        elif has_child:  # E = conj(T) * R
+            append((dot, tw * rx - tx * rw - ty * rz + tz * ry,
+                    tw * ry + tx * rz - ty * rw - tz * rx, tw * rz - tx * ry + ty * rx - tz * rw))
+        else:
+            append(None)
+        j += 1
+    return vals, quats, snapped
 
 
 class BatchEncoder:
@@ -391,6 +612,7 @@ class BatchEncoder:
         self._streams: dict[int, AvatarStream] = {}
         self._free: list[int] = []
         self._lists: dict[int, tuple[list, list]] = {}  # row -> its reconstruction as lists, newer than the arrays
+        self._walks: dict[int, _Walk] = {}  # batch size -> its array walk
         cap = 0
         self._has_state = np.zeros(cap, dtype=bool)
         self._next_frame = np.zeros(cap, dtype=np.int64)
@@ -639,17 +861,17 @@ class BatchEncoder:
                 raise ValueError(f"avatar {ids[int(np.argmin(ok))]}: {what}")
 
         root = np.asarray(root_pos_m, dtype=float).reshape(nb, 3)
-        t_sensor = np.broadcast_to(np.asarray(t_sensor_s, dtype=float), (nb,))
-        t_solve = np.broadcast_to(np.asarray(t_solve_s, dtype=float), (nb,))
+        t_sensor = _shaped(t_sensor_s, (nb,), float)
+        t_solve = _shaped(t_solve_s, (nb,), float)
         check(np.isfinite(root).all(axis=1), _BAD_ROOT)
         check(np.isfinite(t_sensor) & np.isfinite(t_solve), _BAD_TIME)
-        posture = np.broadcast_to(np.asarray(posture), (nb,))
-        style = np.broadcast_to(np.asarray(kneel_style), (nb,))
+        posture = _shaped(posture, (nb,))
+        style = _shaped(kneel_style, (nb,))
         check((posture >= 0) & (posture <= 2) & (posture == posture.astype(np.int64)) & ((style == 0) | (style == 1)),
               _BAD_POSTURE)
-        valid = np.broadcast_to(np.asarray(sensor_valid, dtype=bool), (nb, N_SENSORS))
+        valid = _shaped(sensor_valid, (nb, N_SENSORS), bool)
         flags = posture.astype(np.int64) | (style.astype(np.int64) << 2) | (valid @ _VALID_BITS)
-        age = np.broadcast_to(np.asarray(sensor_age_ms, dtype=float), (nb, N_SENSORS))
+        age = _shaped(sensor_age_ms, (nb, N_SENSORS), float)
         # 255 for never seen, non-finite or 255 ms and older, else the rounded age, at least 0 (as _ages)
         age = np.rint(np.where(np.isfinite(age), age, float(AGE_UNKNOWN_MS)))
         ages = np.minimum(np.maximum(age, 0.0), float(AGE_UNKNOWN_MS)).astype(np.uint8)
@@ -676,7 +898,8 @@ class BatchEncoder:
         prev_w = prev_q = None
         if has:
             prev_w, prev_q = self._lists.get(row) or (self._vals[:, row].tolist(), self._quats[:, :, row].tolist())
-        vals_w, quats_w = _quantize_one(lay, lq[lay.order].tolist(), prev_w, prev_q, float(self._cos_half[row]))
+        vals_w, quats_w, snapped = _quantize_one(lay, lq.tolist(), prev_w, prev_q,
+                                                 float(self._cos_half[row]))
         self._lists[row] = (vals_w, quats_w)
         pos = lay.pos_list
         vals = [vals_w[p] for p in pos]
@@ -695,7 +918,8 @@ class BatchEncoder:
         key = pack([aid, frame, 0, t_sensor, solve_us, flags, ages, root, self._key_blob(vals)])
         delta = None
         if has:
-            blob = self._delta_blob([prev_w[p] for p in pos], vals)
+            order = lay.order_list
+            blob = self._delta_blob(vals_w, prev_w, sorted(order[j] for j in snapped if vals_w[j] != prev_w[j]))
             delta = pack([aid, frame, 1, t_sensor, solve_us, flags, ages,
                           [root[0] - prev_root[0], root[1] - prev_root[1], root[2] - prev_root[2]], blob])
             if len(delta) >= len(key):
@@ -710,22 +934,21 @@ class BatchEncoder:
         bits = kw * len(vals)
         return (acc << (-bits % 8)).to_bytes((bits + 7) // 8, "big")
 
-    def _delta_blob(self, base: list[int], new: list[int]) -> bytes:
-        """The delta blob (SPEC 6.3) from one avatar's point values ``base`` to ``new`` (wire order), in
-        Python ints: the fewest bits for each changed joint's differences, absolute when its index
-        changes or they need more than 15 bits."""
-        b, kw = self._lay.bits, self._lay.key_width
+    def _delta_blob(self, new: list[int], base: list[int], changed: list[int]) -> bytes:
+        """The delta blob (SPEC 6.3) from one avatar's point values ``base`` to ``new`` (walk order),
+        in Python ints: the fewest bits for each changed joint's differences, absolute when its index
+        changes or they need more than 15 bits. changed: the wire positions whose values differ, in order."""
+        lay = self._lay
+        b, kw, pos, top = lay.bits, lay.key_width, lay.pos_list, len(new) - 1
         s0, s1, s3, m = 2 * b, b, 3 * b, (1 << b) - 1
         mask = body = n_body = 0
-        for v, u in zip(new, base, strict=True):
-            mask <<= 1
-            if v == u:
-                continue
-            mask |= 1
+        for i in changed:
+            v, u = new[pos[i]], base[pos[i]]
+            mask |= 1 << (top - i)
             if v >> s3 == u >> s3:
                 d0, d1, d2 = ((v >> s0) & m) - ((u >> s0) & m), ((v >> s1) & m) - ((u >> s1) & m), (v & m) - (u & m)
-                w = max((d0 if d0 >= 0 else ~d0).bit_length(), (d1 if d1 >= 0 else ~d1).bit_length(),
-                        (d2 if d2 >= 0 else ~d2).bit_length()) + 1
+                # d ^ (d >> 63) is d, or ~d when negative: the widest one's bits, + 1 for the sign
+                w = ((d0 ^ (d0 >> 63)) | (d1 ^ (d1 >> 63)) | (d2 ^ (d2 >> 63))).bit_length() + 1
                 if w <= ABSOLUTE_CODE:
                     f = (1 << w) - 1
                     body = (body << (4 + 3 * w)) | ((w - 1) << 3 * w) | ((d0 & f) << 2 * w) | ((d1 & f) << w) | (d2 & f)
@@ -742,24 +965,40 @@ class BatchEncoder:
         lay = self._lay
         if len(rows) < WALK_MIN_AVATARS:  # one avatar at a time, its reconstruction kept as lists
             out = np.empty((self.n_joints, len(rows)), dtype=np.int64)
-            lq_walk = lq[:, lay.order]
+            lq_rows = lq.tolist()
             for b, row in enumerate(rows):
                 prev = None
                 if has[b]:
                     prev = self._lists.get(row) or (self._vals[:, row].tolist(), self._quats[:, :, row].tolist())
-                v, q = _quantize_one(lay, lq_walk[b].tolist(), *(prev or (None, None)), float(self._cos_half[row]))
+                v, q, _ = _quantize_one(lay, lq_rows[b], *(prev or (None, None)), float(self._cos_half[row]))
                 self._lists[row] = (v, q)
                 out[:, b] = v
             return out
-        quats, vals = self._quats[:, :, sel], self._vals[:, sel]  # updated in place (copies for index rows)
+        cos_half = self._cos_half[sel]
         if not has.all():  # no reconstruction: nothing passes the keep test, and no index to keep
-            quats[:, :, ~has] = 0.0
+            cos_half = np.where(has, cos_half, np.inf)
+        if len(rows) >= SPECULATE_AVATARS:
+            cols = np.array(rows, dtype=np.int64)
+            if not has.all():
+                self._vals[:, cols[~has]] = -1
+            _walk_wide(lay, lq, self._quats, self._vals, cols, sel, cos_half)
+            return self._vals[:, sel]
+        quats, vals = self._quats[:, :, sel], self._vals[:, sel]  # updated in place (copies for index rows)
+        if not has.all():
             vals[:, ~has] = -1
-        _walk(lay, lq.transpose(1, 2, 0)[lay.order], quats, vals, self._cos_half[sel])
+        self._walk(len(rows)).run(lq, quats, vals, cos_half)
         if not isinstance(sel, slice):
             self._quats[:, :, sel] = quats
             self._vals[:, sel] = vals
         return vals
+
+    def _walk(self, nb: int) -> _Walk:
+        """The array walk for ``nb`` avatars (the last few sizes' kept, so a steady batch makes its arrays once)."""
+        walk = self._walks.pop(nb, None) or _Walk(self._lay, nb)
+        self._walks[nb] = walk  # the most recent last
+        while len(self._walks) > _WALKS_KEPT:
+            del self._walks[next(iter(self._walks))]
+        return walk
 
     def _flush_lists(self) -> None:
         """The reconstructions kept as lists (one avatar at a time) back into the arrays."""
