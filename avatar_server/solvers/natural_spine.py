@@ -15,6 +15,7 @@ so the skull base lands where the head sensor puts it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -22,20 +23,28 @@ import numpy as np
 
 from ..skeleton import Skeleton
 from ..transforms import (
-    cross,
+    _QM_A,
+    _QM_B,
+    _QM_SIGN,
+    _SMALL,
     matrix_from_quat,
     matrix_from_rotvec,
     norm,
     quat_from_matrix,
-    quat_multiply,
     rotvec_from_matrix,
 )
 from .spine import (
+    _ROLLS,
+    _V_PARTS,
+    _ZXY_YZX,
     CERVICAL,
+    SharedAxisMultipliers,
     SpineJoints,
+    components_first,
+    components_last,
     shared_axis_coefficients,
     shared_axis_multipliers,
-    shared_axis_sums,
+    shared_axis_turns,
     sinc,
     turn_between,
 )
@@ -96,14 +105,32 @@ class SpineModel(SpineJoints):
         return w / w.sum() * self.params.neck_share
 
     @cached_property
+    def cervical_share(self) -> float:
+        """How much of the neck rotation the cervical joints take together (vc1's frame has turned)."""
+        return self.cervical_weights.sum()
+
+    @cached_property
+    def joint_slices(self) -> tuple[slice | np.ndarray, ...]:
+        """The lumbar, thoracic and cervical joints' indices, as slices where they are runs
+        (setting a run of joints costs a fraction of setting listed ones)."""
+        def run(idx: np.ndarray) -> slice | np.ndarray:
+            return slice(idx[0], idx[-1] + 1) if np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))) else idx
+        return run(self.lt_index[:N_LUMBAR]), run(self.lt_index[N_LUMBAR:]), run(self.cervical_index)
+
+    @cached_property
+    def damping_eye(self) -> np.ndarray:
+        """(4, 4): the Levenberg-Marquardt damping on the diagonal."""
+        return self.params.damping * np.eye(4)
+
+    @cached_property
     def cervical_cumulative(self) -> np.ndarray:
         """How much of the neck rotation each cervical joint's frame has turned (vc7 .. vc1)."""
         return np.cumsum(self.cervical_weights)
 
     @cached_property
-    def chain_multipliers(self) -> np.ndarray:
-        """(3, 2, 12): for the lumbar, thoracic and neck chains, the multiple k of the chain's
-        per-segment rotation vector that turns each offset (zero-padded), and k^2 / 2."""
+    def chain_multipliers(self) -> SharedAxisMultipliers:
+        """For the lumbar, thoracic and neck chains, the multiples k (3, 12) of the chain's
+        per-segment rotation vector that turn each offset (zero-padded)."""
         k = np.zeros((3, N_THORACIC))
         k[0, :N_LUMBAR] = np.arange(1, N_LUMBAR + 1)
         k[1] = np.arange(1, N_THORACIC + 1)
@@ -112,13 +139,25 @@ class SpineModel(SpineJoints):
 
     @cached_property
     def phasor_steps(self) -> np.ndarray:
-        """(10,): half the per-joint multiplier steps the phasor path turns by (see _PHASOR_CHAIN)."""
-        return 0.5 * np.concatenate([[1.0, 1.0], self.cervical_weights, [0.0]])
+        """(10,): i times half the per-joint multiplier steps the phasor path turns by (see _PHASOR_CHAIN)."""
+        return 1j * (0.5 * np.concatenate([[1.0, 1.0], self.cervical_weights, [0.0]]))
 
     @cached_property
     def chain_offset_sums(self) -> np.ndarray:
         """(3, 3) or (B, 3, 3): each chain's offsets summed (its sum at zero rotation)."""
         return self.chain_offsets.sum(axis=-2)
+
+    @cached_property
+    def _planar_offset_sums(self) -> dict[int, np.ndarray]:
+        return {}
+
+    def planar_offset_sums(self, lead_ndim: int) -> np.ndarray:
+        """:attr:`chain_offset_sums` planar, (3, 3, ...) (xyz, chain), broadcasting against
+        ``lead_ndim`` leading axes (the avatars' axis last)."""
+        if lead_ndim not in self._planar_offset_sums:
+            o = _planar(self.chain_offset_sums)
+            self._planar_offset_sums[lead_ndim] = o.reshape((3, 3) + (1,) * (lead_ndim - o.ndim + 2) + o.shape[2:])
+        return self._planar_offset_sums[lead_ndim]
 
     @cached_property
     def vc7_offset(self) -> np.ndarray:
@@ -178,38 +217,85 @@ def _skull_base(model: SpineModel, chain: np.ndarray, head_rel: np.ndarray) -> t
 _PHASOR_MIN = 100
 
 
-def _rodrigues_sums(model: SpineModel, r: np.ndarray) -> np.ndarray:
+_PLANAR = {n: (n - 1, n - 2) + tuple(range(n - 2)) for n in range(2, 10)}
+
+
+def _planar(a: np.ndarray) -> np.ndarray:
+    """A view of a (..., m, n) as (n, m, ...)."""
+    return a.transpose(_PLANAR[a.ndim])
+
+
+def _rodrigues_sums(model: SpineModel, r: np.ndarray, phasors: bool | None = None) -> np.ndarray:
     """sum_i exp(k_ci r_c) offsets_ci for the lumbar, thoracic and neck chains at once:
     rotation vectors r (..., 3, 3) (chain, xyz); multipliers k and offsets from the model
     (:attr:`SpineModel.chain_multipliers`, :attr:`SpineModel.chain_offsets`; zero-padded
-    offsets add nothing).
+    offsets add nothing). Returns them planar, (3, 3, ...) (xyz, chain). ``phasors`` picks
+    the path (by default by the number of rotation vectors, see _PHASOR_MIN).
     Every rotation of a chain shares its axis (spine.py: sums of rotations that share an axis)."""
+    lead = r.shape[:-2]
     t = norm(r) + 1e-300
-    if r.size < 3 * _PHASOR_MIN:
+    if not (r.size >= 3 * _PHASOR_MIN if phasors is None else phasors):
         v = np.matmul(shared_axis_coefficients(t, model.chain_multipliers), model.chain_offsets)  # (..., C, 2, 3)
+        v_parts = _planar(v.reshape(lead + (3, 6)))
     else:
         # Many points: e^(i k t / 2) by a running product of each chain's per-joint phasors
         # (a few distinct sines per point instead of 2 n), then one matrix product per chain.
-        z = np.cumprod(np.exp(1j * (t[..., _PHASOR_CHAIN] * model.phasor_steps))[..., _PHASOR_GATHER], axis=-1)
+        steps = np.exp(t.take(_PHASOR_CHAIN, axis=-1) * model.phasor_steps)  # t i step: as i (t step) rounds
+        z = np.cumprod(steps.take(_PHASOR_GATHER, axis=-1).reshape(lead + (3, N_THORACIC)), axis=-1)
         s2 = z.imag * (2.0 / t)[..., None]  # 2 sin(k t / 2) / t
-        lead = z.shape[:-2]
         coef = np.empty((3,) + lead + (2, N_THORACIC))  # chain first, for one product per chain
-        cz = np.moveaxis(coef, 0, -3)
+        cz = coef.transpose(tuple(range(1, len(lead) + 1)) + (0, len(lead) + 1, len(lead) + 2))  # chain third last
         cz[..., 0, :] = s2 * z.real  # sin(k t) / t
         cz[..., 1, :] = 0.5 * s2 * s2  # (1 - cos(k t)) / t^2
         off = model.chain_offsets
         if off.ndim == 3:
-            v = np.moveaxis(np.matmul(coef.reshape(3, -1, N_THORACIC), off).reshape((3,) + lead + (2, 3)), 0, -3)
+            v = np.matmul(coef.reshape(3, -1, N_THORACIC), off).reshape((3,) + lead + (6,))  # chain first
+            v_parts = v.transpose((len(lead) + 1, 0) + tuple(range(1, len(lead) + 1)))
         else:
-            v = np.matmul(cz, off)
-    return shared_axis_sums(r, v, model.chain_offset_sums)
+            v_parts = _planar(np.matmul(cz, off).reshape(lead + (3, 6)))
+    r_rolled = _planar(r).take(_ROLLS, axis=0)
+    return model.planar_offset_sums(len(lead)) + shared_axis_turns(r_rolled, v_parts.take(_V_PARTS, axis=0))
+
+
+def _norm3(v: np.ndarray, in_order: bool) -> np.ndarray:
+    """Lengths (...) of vectors v (3, ...) as transforms.norm rounds them, whatever v's memory
+    layout: its einsum adds the squares in order for strided vectors (in_order), as
+    (x^2 + z^2) + y^2 for contiguous ones."""
+    sq = v * v
+    return np.sqrt((sq[0] + sq[1]) + sq[2] if in_order else (sq[0] + sq[2]) + sq[1])
 
 
 def _rotvec_of_unit_quat(q: np.ndarray) -> np.ndarray:
     """Rotation vectors (angle in [0, pi]) of unit (w, x, y, z) quaternions."""
-    v = q[..., 1:] * np.copysign(1.0, q[..., :1])
-    s = norm(v)[..., None] + 1e-300
-    return v * (2.0 * np.arctan2(s, np.abs(q[..., :1])) / s)
+    return components_last(_planar_rotvec(components_first(q), not q.flags.c_contiguous))
+
+
+def _planar_rotvec(q: np.ndarray, in_order: bool) -> np.ndarray:
+    """Rotation vectors (3, ...) (angle in [0, pi]) of unit (w, x, y, z) quaternions (4, ...),
+    rounded as :func:`_rotvec_of_unit_quat` rounds them for quaternions in a strided array
+    (in_order, what transforms.quat_multiply gives for few) or a contiguous one (see :func:`_norm3`)."""
+    w, v = q[0], q[1:]
+    s = _norm3(v, in_order) + 1e-300
+    # the sign that makes w >= 0 taken into the factor: v (-f) rounds as (-v) f
+    return v * np.copysign(2.0 * np.arctan2(s, np.abs(w)) / s, w)
+
+
+# Quaternion products as transforms.quat_multiply computes them, rounding and memory layout
+# (its two forms add the four products in different orders, and a later norm adds in an
+# order that follows the layout): for few quaternions its gathered form, planar, the
+# entries gathered by one take, a -1 sign by a negated copy.
+_QM_SIGNED_B = _QM_B.ravel() + 3 * (_QM_SIGN.ravel() < 0)  # of (w, x, y, z, -x, -y, -z)
+
+
+def _conj_product_factors(b: np.ndarray, lead: tuple[int, ...]) -> np.ndarray | None:
+    """(4, 4, *lead): what :func:`_trunk_points` multiplies vt1's gathered quaternion by for
+    conj(q_vt1) * b, b (..., 4) broadcasting against ``lead``; None where transforms.quat_multiply
+    would take its other form."""
+    if 4 * math.prod(lead) + b.size > _SMALL:
+        return None
+    f = components_first(b).take(_QM_B.ravel(), axis=0).reshape((4, 4) + b.shape[:-1])
+    f = f * _QM_CONJ_SIGN.reshape((4, 4) + (1,) * (b.ndim - 1))  # (c a) b s rounds as a (b (c s))
+    return np.broadcast_to(f.reshape((4, 4) + (1,) * (len(lead) - b.ndim + 1) + b.shape[:-1]), (4, 4) + lead).copy()
 
 
 def _trunk_points(model: SpineModel, trunk: np.ndarray, head_rel_q: np.ndarray):
@@ -220,23 +306,71 @@ def _trunk_points(model: SpineModel, trunk: np.ndarray, head_rel_q: np.ndarray):
     Returns the skull base position (..., 3) relative to vl5 in the root frame, the same
     for vt1 plus vt1's turned :attr:`SpineModel.vc7_offset`, vt1's (w, x, y, z) rotation
     (..., 4) relative to the root, and the neck's rotation vector (..., 3) in vt1's frame."""
-    t = norm(trunk)[..., None] * _HALF_TURNS
-    q = np.concatenate([np.cos(t), _HALF_TURNS * sinc(t) * trunk], axis=-1)  # vl1 / vl5, vt1 / vl1
-    q_lum = q[..., 0, :]
-    q_vt1 = quat_multiply(q_lum, q[..., 1, :])
-    neck = _rotvec_of_unit_quat(quat_multiply(q_vt1 * _CONJ, head_rel_q))
-    sums = _rodrigues_sums(model, np.concatenate([trunk, neck[..., None, :]], axis=-2))
-    # sums (..., 3, 3): lumbar, thoracic, neck, each in its base frame
-    # the thoracic sum turned from vl1's frame, the neck's from vt1's
-    carry = np.concatenate([q_lum[..., None, :], q_vt1[..., None, :]], axis=-2)
-    u = carry[..., 1:]
-    w = sums[..., 1:, :]
-    turned = w + 2.0 * cross(u, carry[..., :1] * w + cross(u, w))
-    to_vt1 = sums[..., 0, :] + turned[..., 0, :]  # up to vt1's centre plus vt1's turned vc7 offset
-    return to_vt1 + turned[..., 1, :], to_vt1, q_vt1, neck
+    factors = _conj_product_factors(head_rel_q, trunk.shape[:-2])
+    return tuple(components_last(a) for a in _chain_points(model, trunk, head_rel_q, factors))
 
 
-_HALF_TURNS = np.array([[0.5 * N_LUMBAR], [0.5 * N_THORACIC]])
+def _quat_multiply_large(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a * b (4, ...) for quaternions a, b (4, ...) (broadcasting), as transforms.quat_multiply
+    computes it for many quaternions (its products in its order)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    out = np.empty((4,) + np.broadcast_shapes(a.shape[1:], b.shape[1:]))
+    out[0] = aw * bw - ax * bx - ay * by - az * bz
+    out[1] = aw * bx + ax * bw + ay * bz - az * by
+    out[2] = aw * by - ax * bz + ay * bw + az * bx
+    out[3] = aw * bz + ax * by - ay * bx + az * bw
+    return out
+
+
+def _chain_points(model: SpineModel, trunk: np.ndarray, head_rel_q: np.ndarray, head_factors: np.ndarray | None,
+                  few: bool | None = None, phasors: bool | None = None):
+    """:func:`_trunk_points`, planar ((3, ...), (3, ...), (4, ...), (3, ...)), given
+    :func:`_conj_product_factors` (head_rel_q). ``few`` and ``phasors`` pick the paths (by
+    default by the number of points): the products' gathered form (transforms.quat_multiply's
+    for few quaternions) and :func:`_rodrigues_sums`' phasors; a point gets the same result
+    alone as with others only on the same paths."""
+    lead = trunk.shape[:-2]
+    half_turns = _HALF_TURNS.reshape((2,) + (1,) * len(lead))
+    t = components_first(norm(trunk)) * half_turns  # (2, ...): half the turn of vl1 / vl5 and of vt1 / vl1
+    # q (7, 2, ...): (w, x, y, z, -x, -y, -z) of the quaternions of vl1 / vl5 and vt1 / vl1
+    q = np.empty((7, 2) + lead)
+    q[0] = np.cos(t)
+    q[1:4] = (sinc(t) * half_turns) * _planar(trunk)
+    if 4 * t.size <= _SMALL if few is None else few:  # transforms.quat_multiply's bound: both factors' entries
+        np.negative(q[1:4], out=q[4:])
+        g = q.reshape((14,) + lead).take(_QM_GATHER, axis=0)
+        q_vt1 = (g[:16] * g[16:]).reshape((4, 4) + lead).sum(axis=1)  # (4, ...)
+    else:
+        q_vt1 = _quat_multiply_large(q[:4, 0], q[:4, 1])
+    if head_factors is not None:
+        nq = (q_vt1.take(_QM_A.ravel(), axis=0).reshape((4, 4) + lead) * head_factors).sum(axis=1)
+    else:
+        nq = _quat_multiply_large(q_vt1 * _CONJ.reshape((4,) + (1,) * len(lead)), components_first(head_rel_q))
+    neck = _planar_rotvec(nq, head_factors is not None)  # (3, ...)
+    r = np.empty(lead + (3, 3))
+    r[..., :2, :] = trunk
+    r[..., 2, :] = components_last(neck)
+    sums = _rodrigues_sums(model, r, phasors).reshape((9,) + lead)  # xyz, then lumbar, thoracic, neck
+    # the thoracic sum turned from vl1's frame, the neck's from vt1's: w + 2 u x (c w + u x w)
+    # for the quaternions (c, u) of vl1 / vl5 and vt1 / vl5
+    q[:4, 1] = q_vt1
+    u = q.reshape((14,) + lead).take(_U_PARTS, axis=0).reshape((3, 3, 2) + lead)  # u yzx, u zxy, c
+    w = sums.take(_W_PARTS, axis=0).reshape((3, 3, 2) + lead)  # w, w zxy, w yzx
+    inner = (u[2] * w[0] + (u[0] * w[1] - u[1] * w[2])).take(_ZXY_YZX, axis=0)
+    turned = w[0] + 2.0 * (u[0] * inner[:3] - u[1] * inner[3:])
+    to_vt1 = sums[::3] + turned[:, 0]  # up to vt1's centre plus vt1's turned vc7 offset
+    return to_vt1 + turned[:, 1], to_vt1, q_vt1, neck
+
+
+_HALF_TURNS = np.array([0.5 * N_LUMBAR, 0.5 * N_THORACIC])
+# q (7, 2, ...) flattened: entry (component, chain) at 2 component + chain; the product's
+# gathered lumbar entries, then its signed thoracic ones
+_QM_GATHER = np.concatenate([2 * _QM_A.ravel(), 2 * _QM_SIGNED_B + 1])
+_U_PARTS = np.array([4, 5, 6, 7, 2, 3, 6, 7, 2, 3, 4, 5, 0, 1, 0, 1, 0, 1])  # u yzx, u zxy, c of both
+# sums (3, 3, ...) flattened: entry (component, chain) at 3 component + chain; the thoracic and
+# neck ones, then rolled zxy and yzx
+_W_PARTS = np.array([1, 2, 4, 5, 7, 8, 7, 8, 1, 2, 4, 5, 4, 5, 7, 8, 1, 2])
 # phasor path: the per-joint step of each chain's multiplier is 1 for the lumbar and thoracic
 # joints and the cervical weights for the neck; _PHASOR_CHAIN picks each step's chain,
 # _PHASOR_GATHER lays the steps out as (chain, joint), padding on the last entry (step 0)
@@ -245,12 +379,13 @@ _PHASOR_GATHER = np.full((3, N_THORACIC), 2 + len(CERVICAL))
 _PHASOR_GATHER[0, :N_LUMBAR] = 0
 _PHASOR_GATHER[1, :] = 1
 _PHASOR_GATHER[2, :len(CERVICAL)] = np.arange(2, 2 + len(CERVICAL))
+_PHASOR_GATHER = _PHASOR_GATHER.ravel()
 _CONJ = np.array([1.0, -1.0, -1.0, -1.0])
+_QM_CONJ_SIGN = _QM_SIGN * _CONJ[_QM_A]
 
 
 _EPS = 1e-4
-_PROBES = np.concatenate([np.zeros((1, 4)), _EPS * np.eye(4)])
-_EYE4 = np.eye(4)
+_PROBES = np.concatenate([np.zeros((1, 4)), _EPS * np.eye(4)])[:, None]  # (5, 1, 4)
 
 
 def solve_spine_natural(
@@ -289,47 +424,67 @@ def solve_spine_natural(
     straight = np.zeros((b, 3, 3))
     straight[:, 2] = _rotvec_of_unit_quat(head_rel_q)
     sums = _rodrigues_sums(model, straight)
-    rest_chord = sums[:, 0] + sums[:, 1] + sums[:, 2]
+    rest_chord = components_last(sums[:, 0] + sums[:, 1] + sums[:, 2])
     start = turn_between(rest_chord, target)
     x = np.zeros((b, 4))
     x[:, :2] = start[:, ::2] / np.asarray(model.bend_gain)[..., None]
 
-    def residual(x: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
-        """Residuals (5, B, 5) for the candidates x (5, B, 4) (a point and its probes), and
-        the point's chain (what :func:`_trunk_points` gives besides the skull base)."""
-        pos, to_vt1, q_vt1, neck = _trunk_points(model, rotvecs(x), head_rel_q)
-        prior = p.prior_weight_m * x[..., 2:]  # keep the thoracic bend near its share
-        return np.concatenate([pos - target, prior], axis=-1), (to_vt1[0], q_vt1[0], neck[0])
+    # the paths five points per avatar take, also for the last step's one point
+    n_points = len(_PROBES)
+    head_factors = _conj_product_factors(head_rel_q, (n_points, b))
+    few = 4 * 2 * n_points * b <= _SMALL
+    phasors = n_points * b * 9 >= 3 * _PHASOR_MIN
+
+    def residual(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals (n, B, 5) for the candidates x (n, B, 4) (a point and its probes, or the
+        point alone), and the point's chain (10, B): what :func:`_trunk_points` gives besides
+        the skull base, planar."""
+        factors = head_factors if head_factors is None or len(x) == n_points else head_factors[:, :, :len(x)]
+        pos, to_vt1, q_vt1, neck = _chain_points(model, rotvecs(x), head_rel_q, factors, few, phasors)
+        r = np.empty(x.shape[:-1] + (5,))
+        r[..., :3] = components_last(pos) - target
+        r[..., 3:] = p.prior_weight_m * x[..., 2:]  # keep the thoracic bend near its share
+        return r, np.concatenate([to_vt1[:, 0], q_vt1[:, 0], neck[:, 0]])
 
     # Each step costs one evaluation of five points: the new point and its four finite-
-    # difference probes, so an accepted step already has the next Jacobian. A step that
-    # does not lower the residual is refused and retried at a quarter of its length.
-    r, kept = residual(x[None] + _PROBES[:, None])  # (5, B, 5)
+    # difference probes, so an accepted step already has the next Jacobian (the last step
+    # needs none: the point alone). A step that does not lower the residual is refused and
+    # retried at a quarter of its length.
+    r, kept = residual(x + _PROBES)  # (5, B, 5)
+    r0 = r[0]
+    rr = (r0**2).sum(axis=-1)
     scale = np.ones((b, 1))
-    for _ in range(p.iterations):
-        jac = np.moveaxis((r[1:] - r[0]) / _EPS, 0, -1)  # (B, 5, 4)
-        jt = np.swapaxes(jac, 1, 2)
-        step = np.linalg.solve(jt @ jac + p.damping * _EYE4, -(jt @ r[0][..., None]))[..., 0]
+    for i in range(p.iterations):
+        jac = ((r[1:] - r0) / _EPS).transpose(1, 2, 0)  # (B, 5, 4)
+        jt = jac.swapaxes(1, 2)
+        step = np.linalg.solve(jt @ jac + model.damping_eye, -(jt @ r0[..., None]))[..., 0]
         x_new = x + scale * step
-        r_new, new = residual(x_new[None] + _PROBES[:, None])
-        improved = np.sum(r_new[0] ** 2, axis=-1) < np.sum(r[0] ** 2, axis=-1)
-        x = np.where(improved[:, None], x_new, x)
-        r = np.where(improved[None, :, None], r_new, r)
-        kept = tuple(np.where(improved[:, None], a, k) for a, k in zip(new, kept, strict=True))
-        scale = np.where(improved[:, None], 1.0, 0.25 * scale)
+        last = i + 1 == p.iterations
+        r_new, new = residual(x_new[None] if last else x_new + _PROBES)
+        rr_new = (r_new[0] ** 2).sum(axis=-1)
+        improved = rr_new < rr
+        keep = improved[:, None]
+        x = np.where(keep, x_new, x)
+        kept = np.where(improved, new, kept)
+        if not last:
+            r = np.where(keep, r_new, r)
+            r0 = r[0]
+            rr = np.where(improved, rr_new, rr)
+            scale = np.where(keep, 1.0, 0.25 * scale)
 
     trunk = rotvecs(x)
-    to_vt1, q_vt1, neck_rv = kept
-    nl = N_LUMBAR
+    kept = np.ascontiguousarray(kept.T)
+    to_vt1, q_vt1, neck_rv = kept[:, :3], kept[:, 3:7], kept[:, 7:]
     nc = len(model.cervical_weights)
     rv = np.empty((b, 2 + nc + 1, 3))
     rv[:, :2] = trunk
     rv[:, 2:2 + nc] = neck_rv[:, None, :] * model.cervical_weights[:, None]
-    rv[:, -1] = neck_rv * model.cervical_weights.sum()
+    rv[:, -1] = neck_rv * model.cervical_share
     m = matrix_from_rotvec(rv)  # lumbar, thoracic, cervical joints, vc1 relative to vt1
-    local_rot[:, model.lt_index[:nl]] = m[:, 0:1]
-    local_rot[:, model.lt_index[nl:]] = m[:, 1:2]
-    local_rot[:, model.cervical_index] = m[:, 2:2 + nc]
+    lumbar, thoracic, cervical = model.joint_slices
+    local_rot[:, lumbar] = m[:, 0:1]
+    local_rot[:, thoracic] = m[:, 1:2]
+    local_rot[:, cervical] = m[:, 2:2 + nc]
     vt1_rel = matrix_from_quat(q_vt1)
     local_rot[:, model.skullbase] = np.swapaxes(vt1_rel @ m[:, -1], -1, -2) @ head_rel
     vt1_in_root = model.vl5_offset + to_vt1 - (vt1_rel @ model.vc7_offset[..., None])[..., 0]

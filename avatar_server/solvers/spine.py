@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import NamedTuple
 
 import numpy as np
 
@@ -103,6 +104,14 @@ _HALVES = np.array([[1.0], [0.5]])
 _POWERS = np.array([[1], [2]])
 
 
+class SharedAxisMultipliers(NamedTuple):
+    """What :func:`shared_axis_coefficients` takes for multipliers k (C, n): the angle
+    multiples [k, k / 2] (C, 2, n) the sines are taken at, and the weights [k, k^2 / 2]."""
+
+    angles: np.ndarray
+    weights: np.ndarray
+
+
 def sinc(a: np.ndarray) -> np.ndarray:
     """sin(a) / a for a >= 0, 1 at 0 (sin(x) is x exactly for x this small); np.sinc costs
     ten times more calls."""
@@ -110,32 +119,70 @@ def sinc(a: np.ndarray) -> np.ndarray:
     return np.sin(a) / a
 
 
-def shared_axis_multipliers(k: np.ndarray) -> np.ndarray:
-    """(C, 2, n) for multipliers k (C, n): [k, k^2 / 2], what :func:`shared_axis_coefficients` takes."""
-    return np.stack([k, 0.5 * k * k], axis=-2)
+def shared_axis_multipliers(k: np.ndarray) -> SharedAxisMultipliers:
+    """:class:`SharedAxisMultipliers` for multipliers k (C, n)."""
+    return SharedAxisMultipliers(_HALVES * k[:, None], np.stack([k, 0.5 * k * k], axis=-2))
 
 
-def shared_axis_coefficients(t: np.ndarray, multipliers: np.ndarray) -> np.ndarray:
+def shared_axis_coefficients(t: np.ndarray, multipliers: SharedAxisMultipliers) -> np.ndarray:
     """(..., C, 2, n): [sin(k t)/t, (1 - cos(k t))/t^2] for angles t (..., C) and
-    :func:`shared_axis_multipliers` (C, 2, n); the V1, V2 weights of the offsets."""
-    s = sinc((t[..., None, None] * _HALVES) * multipliers[:, :1])  # at k t and k t / 2
-    return s**_POWERS * multipliers
+    :func:`shared_axis_multipliers`; the V1, V2 weights of the offsets."""
+    # t (k / 2) rounds as (t / 2) k: halving is exact
+    s = sinc(t[..., None, None] * multipliers.angles)  # at k t and k t / 2
+    return s**_POWERS * multipliers.weights
+
+
+# Planar arrays: a vector array (..., 3) viewed components first (3, ...). The rolled copies
+# a cross product takes (a_yzx * b_zxy - a_zxy * b_yzx, element for element what
+# transforms.cross computes) are then rows gathered by one ``take`` (on a few vectors a tenth
+# of the cost of a[..., idx]) and every product runs on contiguous arrays of one shape.
+_ROLLS = np.array([1, 2, 0, 2, 0, 1])  # the yzx rows, then the zxy rows
+_ZXY_YZX = np.array([2, 0, 1, 1, 2, 0])
+_V_PARTS = np.array([0, 1, 2, 5, 3, 4, 4, 5, 3])  # of [V1, V2] flattened: V1, V2 zxy, V2 yzx
+
+
+_FIRST = {n: (n - 1,) + tuple(range(n - 1)) for n in range(1, 10)}  # transposes by rank
+_LAST = {n: tuple(range(1, n)) + (0,) for n in range(1, 10)}
+
+
+def components_first(a: np.ndarray) -> np.ndarray:
+    """A view of a (..., k) as (k, ...)."""
+    return a.transpose(_FIRST[a.ndim])
+
+
+def components_last(a: np.ndarray) -> np.ndarray:
+    """A view of a (k, ...) as (..., k)."""
+    return a.transpose(_LAST[a.ndim])
+
+
+def shared_axis_turns(r_rolled: np.ndarray, v_parts: np.ndarray) -> np.ndarray:
+    """r x (V1 + r x V2) (3, ...), components first, for r's rows rolled, r_rolled (6, ...) =
+    [r_yzx, r_zxy], and v_parts (9, ...) = [V1, V2_zxy, V2_yzx] (broadcasting)."""
+    r_yzx, r_zxy = r_rolled[:3], r_rolled[3:]
+    inner = (v_parts[:3] + (r_yzx * v_parts[3:6] - r_zxy * v_parts[6:])).take(_ZXY_YZX, axis=0)
+    return r_yzx * inner[:3] - r_zxy * inner[3:]
 
 
 def shared_axis_sums(r: np.ndarray, v: np.ndarray, offset_sums: np.ndarray) -> np.ndarray:
-    """O + r x (V1 + r x V2) for rotation vectors r (..., 3), v = [V1, V2] (..., 2, 3)."""
-    return offset_sums + cross(r, v[..., 0, :] + cross(r, v[..., 1, :]))
+    """O + r x (V1 + r x V2) for rotation vectors r (..., 3), v = [V1, V2] (..., 2, 3) (the
+    same leading axes), offset sums O broadcasting against (..., 3). The result is laid out
+    components first in memory, as transforms.cross lays out a few vectors' products (the
+    order a later sum over its components adds in follows the layout)."""
+    r_rolled = components_first(r).take(_ROLLS, axis=0)
+    v_parts = components_first(v.reshape(v.shape[:-2] + (6,))).take(_V_PARTS, axis=0)
+    return offset_sums + components_last(shared_axis_turns(r_rolled, v_parts))
 
 
 def turn_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Rotation vectors (..., 3) of the shortest turns taking directions a onto b (zero
     for parallel or opposite ones)."""
-    axis = cross(a, b)
+    axis = cross(a, b)  # (its layout decides the order norm() adds in; keep transforms.cross here)
     s = norm(axis)[..., None] + 1e-300
     return axis * (np.arctan2(s, np.sum(a * b, axis=-1, keepdims=True)) / s)
 
 
 _MULTIPLIERS = shared_axis_multipliers(np.arange(1.0, len(LUMBAR_THORACIC) + 1)[None])
+_MULTIPLIERS_TO_VT1 = shared_axis_multipliers(np.arange(1.0, len(LUMBAR_THORACIC))[None])  # all but the neck
 _ENDS = np.array([[1.0], [len(LUMBAR_THORACIC)]])
 
 
@@ -176,7 +223,7 @@ def solve_spine_paper(
     vt1_rot = root_rot @ m[:, 1]
     # cervical joints are identity, so vc1's world rotation is vt1's
     local_rot[:, geom.skullbase] = np.swapaxes(vt1_rot, -1, -2) @ head_rot
-    v = np.matmul(shared_axis_coefficients(norm(rv)[:, None], _MULTIPLIERS[..., :-1]), geom.lever_offsets[:-1])
+    v = np.matmul(shared_axis_coefficients(norm(rv)[:, None], _MULTIPLIERS_TO_VT1), geom.lever_offsets[:-1])
     vt1_in_root = geom.vl5_offset + shared_axis_sums(rv, v[:, 0], geom.lever_sum_to_vt1)
     vt1_pos = root_pos + np.einsum("bij,bj->bi", root_rot, vt1_in_root)
     return vt1_rot, vt1_pos
