@@ -143,6 +143,12 @@ class SpineModel(SpineJoints):
         return 1j * (0.5 * np.concatenate([[1.0, 1.0], self.cervical_weights, [0.0]]))
 
     @cached_property
+    def phasor_half_steps(self) -> np.ndarray:
+        """(9,): half the per-joint multiplier steps (the lumbar, the thoracic, the cervical
+        joints'), :attr:`phasor_steps` without its padding, real."""
+        return 0.5 * np.concatenate([[1.0, 1.0], self.cervical_weights])
+
+    @cached_property
     def chain_offset_sums(self) -> np.ndarray:
         """(3, 3) or (B, 3, 3): each chain's offsets summed (its sum at zero rotation)."""
         return self.chain_offsets.sum(axis=-2)
@@ -240,13 +246,16 @@ def _rodrigues_sums(model: SpineModel, r: np.ndarray, phasors: bool | None = Non
     else:
         # Many points: e^(i k t / 2) by a running product of each chain's per-joint phasors
         # (a few distinct sines per point instead of 2 n), then one matrix product per chain.
-        steps = np.exp(t.take(_PHASOR_CHAIN, axis=-1) * model.phasor_steps)  # t i step: as i (t step) rounds
-        z = np.cumprod(steps.take(_PHASOR_GATHER, axis=-1).reshape(lead + (3, N_THORACIC)), axis=-1)
-        s2 = z.imag * (2.0 / t)[..., None]  # 2 sin(k t / 2) / t
         coef = np.empty((3,) + lead + (2, N_THORACIC))  # chain first, for one product per chain
         cz = coef.transpose(tuple(range(1, len(lead) + 1)) + (0, len(lead) + 1, len(lead) + 2))  # chain third last
-        cz[..., 0, :] = s2 * z.real  # sin(k t) / t
-        cz[..., 1, :] = 0.5 * s2 * s2  # (1 - cos(k t)) / t^2
+        if math.prod(lead) < _UNROLLED_MIN:
+            steps = np.exp(t.take(_PHASOR_CHAIN, axis=-1) * model.phasor_steps)  # t i step: as i (t step) rounds
+            z = np.cumprod(steps.take(_PHASOR_GATHER, axis=-1).reshape(lead + (3, N_THORACIC)), axis=-1)
+            s2 = z.imag * (2.0 / t)[..., None]  # 2 sin(k t / 2) / t
+            cz[..., 0, :] = s2 * z.real  # sin(k t) / t
+            cz[..., 1, :] = 0.5 * s2 * s2  # (1 - cos(k t)) / t^2
+        else:
+            _phasor_coefficients(model, components_first(t), np.moveaxis(coef, -1, 0))
         off = model.chain_offsets
         if off.ndim == 3:
             v = np.matmul(coef.reshape(3, -1, N_THORACIC), off).reshape((3,) + lead + (6,))  # chain first
@@ -263,6 +272,49 @@ def _norm3(v: np.ndarray, in_order: bool) -> np.ndarray:
     (x^2 + z^2) + y^2 for contiguous ones."""
     sq = v * v
     return np.sqrt((sq[0] + sq[1]) + sq[2] if in_order else (sq[0] + sq[2]) + sq[1])
+
+
+# From this many points on, the phasor path runs its products joint by joint, the points'
+# axis last (np.cumprod over the joints' axis, and its complex exponentials, cost more)
+_UNROLLED_MIN = 600
+# the phasor steps' chains without the padding step, and each chain's joints
+_PHASOR_CHAIN_NO_PAD = np.array([0, 1] + [2] * len(CERVICAL))
+
+
+def _phasor_coefficients(model: SpineModel, t: np.ndarray, coef: np.ndarray) -> None:
+    """The phasor path's coefficients into coef (12, 3, ..., 2) (joint first, a view), for
+    the chains' angles t (3, ...): what np.cumprod of e^(i t step) and the products after
+    it give, bit for bit (a complex product's parts as np.cumprod computes them; cos and sin
+    as np.exp computes e^(i a)), with the points on the last axis."""
+    a = t.take(_PHASOR_CHAIN_NO_PAD, axis=0) * model.phasor_half_steps.reshape((-1,) + (1,) * (t.ndim - 1))
+    c, s = np.cos(a), np.sin(a)
+    lead = t.shape[1:]
+    # each joint's step (12, 3, ...): the lumbar and thoracic chains turn by one step per joint
+    sc = np.empty((N_THORACIC, 3) + lead)
+    ss = np.empty((N_THORACIC, 3) + lead)
+    nc = len(CERVICAL)
+    for st, f in ((sc, c), (ss, s)):
+        st[:, :2] = f[:2]
+        st[:nc, 2] = f[2:]
+    zr = np.empty((N_THORACIC, 3) + lead)
+    zi = np.empty((N_THORACIC, 3) + lead)
+    zr[0], zi[0] = sc[0], ss[0]
+    tmp = np.empty((3,) + lead)
+    for k in range(1, N_THORACIC):
+        ch = slice(0 if k < N_LUMBAR else 1, 3 if k < nc else 2)  # the chains still running
+        ar, ai, br, bi, o = zr[k - 1, ch], zi[k - 1, ch], sc[k, ch], ss[k, ch], tmp[ch]
+        np.multiply(ar, br, out=zr[k, ch])
+        np.multiply(ai, bi, out=o)
+        zr[k, ch] -= o
+        np.multiply(ar, bi, out=zi[k, ch])
+        np.multiply(ai, br, out=o)
+        zi[k, ch] += o
+    # past a chain's end the product goes on by 1 + 0i
+    zr[N_LUMBAR:, 0], zi[N_LUMBAR:, 0] = zr[N_LUMBAR - 1, 0], zi[N_LUMBAR - 1, 0]
+    zr[nc:, 2], zi[nc:, 2] = zr[nc - 1, 2], zi[nc - 1, 2]
+    s2 = zi * (2.0 / t)  # 2 sin(k t / 2) / t
+    np.multiply(s2, zr, out=coef[..., 0])  # sin(k t) / t
+    np.multiply(0.5 * s2, s2, out=coef[..., 1])  # (1 - cos(k t)) / t^2
 
 
 def _rotvec_of_unit_quat(q: np.ndarray) -> np.ndarray:
