@@ -231,17 +231,26 @@ def _planar(a: np.ndarray) -> np.ndarray:
     return a.transpose(_PLANAR[a.ndim])
 
 
-def _rodrigues_sums(model: SpineModel, r: np.ndarray, phasors: bool | None = None) -> np.ndarray:
+def _rodrigues_sums(model: SpineModel, r: np.ndarray) -> np.ndarray:
+    """:func:`_chain_sums` for rotation vectors r (..., 3, 3) (chain, xyz); returns the sums
+    planar, (3, 3, ...) (xyz, chain)."""
+    return _chain_sums(model, np.ascontiguousarray(_planar(r)))
+
+
+def _chain_sums(model: SpineModel, rp: np.ndarray, phasors: bool | None = None) -> np.ndarray:
     """sum_i exp(k_ci r_c) offsets_ci for the lumbar, thoracic and neck chains at once:
-    rotation vectors r (..., 3, 3) (chain, xyz); multipliers k and offsets from the model
-    (:attr:`SpineModel.chain_multipliers`, :attr:`SpineModel.chain_offsets`; zero-padded
-    offsets add nothing). Returns them planar, (3, 3, ...) (xyz, chain). ``phasors`` picks
-    the path (by default by the number of rotation vectors, see _PHASOR_MIN).
+    rotation vectors rp (3, 3, ...) (xyz, chain; contiguous); multipliers k and offsets from
+    the model (:attr:`SpineModel.chain_multipliers`, :attr:`SpineModel.chain_offsets`;
+    zero-padded offsets add nothing). Returns them planar, (3, 3, ...) (xyz, chain).
+    ``phasors`` picks the path (by default by the number of rotation vectors, see _PHASOR_MIN).
     Every rotation of a chain shares its axis (spine.py: sums of rotations that share an axis)."""
-    lead = r.shape[:-2]
-    t = norm(r) + 1e-300
-    if not (r.size >= 3 * _PHASOR_MIN if phasors is None else phasors):
-        v = np.matmul(shared_axis_coefficients(t, model.chain_multipliers), model.chain_offsets)  # (..., C, 2, 3)
+    lead = rp.shape[2:]
+    tp = _norm3(rp, False) + 1e-300  # (3, ...): each chain's angle, as transforms.norm of (..., 3, 3)
+    t = components_last(tp)
+    if not (rp.size >= 3 * _PHASOR_MIN if phasors is None else phasors):
+        # (the matrix product as main's: its operands laid out alike)
+        coef = shared_axis_coefficients(np.ascontiguousarray(t), model.chain_multipliers)
+        v = np.matmul(coef, model.chain_offsets)  # (..., C, 2, 3)
         v_parts = _planar(v.reshape(lead + (3, 6)))
     else:
         # Many points: e^(i k t / 2) by a running product of each chain's per-joint phasors
@@ -255,14 +264,14 @@ def _rodrigues_sums(model: SpineModel, r: np.ndarray, phasors: bool | None = Non
             cz[..., 0, :] = s2 * z.real  # sin(k t) / t
             cz[..., 1, :] = 0.5 * s2 * s2  # (1 - cos(k t)) / t^2
         else:
-            _phasor_coefficients(model, components_first(t), np.moveaxis(coef, -1, 0))
+            _phasor_coefficients(model, tp, np.moveaxis(coef, -1, 0))
         off = model.chain_offsets
         if off.ndim == 3:
             v = np.matmul(coef.reshape(3, -1, N_THORACIC), off).reshape((3,) + lead + (6,))  # chain first
             v_parts = v.transpose((len(lead) + 1, 0) + tuple(range(1, len(lead) + 1)))
         else:
             v_parts = _planar(np.matmul(cz, off).reshape(lead + (3, 6)))
-    r_rolled = _planar(r).take(_ROLLS, axis=0)
+    r_rolled = rp.take(_ROLLS, axis=0)
     return model.planar_offset_sums(len(lead)) + shared_axis_turns(r_rolled, v_parts.take(_V_PARTS, axis=0))
 
 
@@ -287,31 +296,28 @@ def _phasor_coefficients(model: SpineModel, t: np.ndarray, coef: np.ndarray) -> 
     it give, bit for bit (a complex product's parts as np.cumprod computes them; cos and sin
     as np.exp computes e^(i a)), with the points on the last axis."""
     a = t.take(_PHASOR_CHAIN_NO_PAD, axis=0) * model.phasor_half_steps.reshape((-1,) + (1,) * (t.ndim - 1))
-    c, s = np.cos(a), np.sin(a)
+    c, s = np.cos(a), np.sin(a)  # the steps: lumbar, thoracic (each joint's), then the cervical joints'
     lead = t.shape[1:]
-    # each joint's step (12, 3, ...): the lumbar and thoracic chains turn by one step per joint
-    sc = np.empty((N_THORACIC, 3) + lead)
-    ss = np.empty((N_THORACIC, 3) + lead)
     nc = len(CERVICAL)
-    for st, f in ((sc, c), (ss, s)):
-        st[:, :2] = f[:2]
-        st[:nc, 2] = f[2:]
     zr = np.empty((N_THORACIC, 3) + lead)
     zi = np.empty((N_THORACIC, 3) + lead)
-    zr[0], zi[0] = sc[0], ss[0]
-    tmp = np.empty((3,) + lead)
+    zr[0], zi[0] = c[:3], s[:3]
+    tmp = np.empty((2,) + lead)
     for k in range(1, N_THORACIC):
-        ch = slice(0 if k < N_LUMBAR else 1, 3 if k < nc else 2)  # the chains still running
-        ar, ai, br, bi, o = zr[k - 1, ch], zi[k - 1, ch], sc[k, ch], ss[k, ch], tmp[ch]
-        np.multiply(ar, br, out=zr[k, ch])
-        np.multiply(ai, bi, out=o)
-        zr[k, ch] -= o
-        np.multiply(ar, bi, out=zi[k, ch])
-        np.multiply(ai, br, out=o)
-        zi[k, ch] += o
-    # past a chain's end the product goes on by 1 + 0i
-    zr[N_LUMBAR:, 0], zi[N_LUMBAR:, 0] = zr[N_LUMBAR - 1, 0], zi[N_LUMBAR - 1, 0]
-    zr[nc:, 2], zi[nc:, 2] = zr[nc - 1, 2], zi[nc - 1, 2]
+        # the lumbar (while it runs) and thoracic chains, then the neck (while it runs)
+        for ch, st in ((slice(0 if k < N_LUMBAR else 1, 2), slice(0 if k < N_LUMBAR else 1, 2)),
+                       (slice(2, 3), slice(2 + k, 3 + k)))[:1 if k >= nc else 2]:
+            ar, ai, br, bi, o = zr[k - 1, ch], zi[k - 1, ch], c[st], s[st], tmp[:ch.stop - ch.start]
+            np.multiply(ar, br, out=zr[k, ch])
+            np.multiply(ai, bi, out=o)
+            zr[k, ch] -= o
+            np.multiply(ar, bi, out=zi[k, ch])
+            np.multiply(ai, br, out=o)
+            zi[k, ch] += o
+    # past a chain's end: zero, as good as any finite value against its zero offsets
+    for z in (zr, zi):
+        z[N_LUMBAR:, 0] = 0.0
+        z[nc:, 2] = 0.0
     s2 = zi * (2.0 / t)  # 2 sin(k t / 2) / t
     np.multiply(s2, zr, out=coef[..., 0])  # sin(k t) / t
     np.multiply(0.5 * s2, s2, out=coef[..., 1])  # (1 - cos(k t)) / t^2
@@ -384,11 +390,13 @@ def _chain_points(model: SpineModel, trunk: np.ndarray, head_rel_q: np.ndarray, 
     alone as with others only on the same paths."""
     lead = trunk.shape[:-2]
     half_turns = _HALF_TURNS.reshape((2,) + (1,) * len(lead))
-    t = components_first(norm(trunk)) * half_turns  # (2, ...): half the turn of vl1 / vl5 and of vt1 / vl1
+    r = np.empty((3, 3) + lead)  # the chains' rotation vectors, planar: lumbar, thoracic, neck
+    r[:, :2] = _planar(trunk)
+    t = _norm3(r[:, :2], False) * half_turns  # (2, ...): half the turn of vl1 / vl5 and of vt1 / vl1
     # q (7, 2, ...): (w, x, y, z, -x, -y, -z) of the quaternions of vl1 / vl5 and vt1 / vl1
     q = np.empty((7, 2) + lead)
     q[0] = np.cos(t)
-    q[1:4] = (sinc(t) * half_turns) * _planar(trunk)
+    q[1:4] = (sinc(t) * half_turns) * r[:, :2]
     if 4 * t.size <= _SMALL if few is None else few:  # transforms.quat_multiply's bound: both factors' entries
         np.negative(q[1:4], out=q[4:])
         g = q.reshape((14,) + lead).take(_QM_GATHER, axis=0)
@@ -400,10 +408,8 @@ def _chain_points(model: SpineModel, trunk: np.ndarray, head_rel_q: np.ndarray, 
     else:
         nq = _quat_multiply_large(q_vt1 * _CONJ.reshape((4,) + (1,) * len(lead)), components_first(head_rel_q))
     neck = _planar_rotvec(nq, head_factors is not None)  # (3, ...)
-    r = np.empty(lead + (3, 3))
-    r[..., :2, :] = trunk
-    r[..., 2, :] = components_last(neck)
-    sums = _rodrigues_sums(model, r, phasors).reshape((9,) + lead)  # xyz, then lumbar, thoracic, neck
+    r[:, 2] = neck
+    sums = _chain_sums(model, r, phasors).reshape((9,) + lead)  # xyz, then lumbar, thoracic, neck
     # the thoracic sum turned from vl1's frame, the neck's from vt1's: w + 2 u x (c w + u x w)
     # for the quaternions (c, u) of vl1 / vl5 and vt1 / vl5
     q[:4, 1] = q_vt1
