@@ -255,6 +255,17 @@ def _chain_sums(model: SpineModel, rp: np.ndarray, phasors: bool | None = None) 
     else:
         # Many points: e^(i k t / 2) by a running product of each chain's per-joint phasors
         # (a few distinct sines per point instead of 2 n), then one matrix product per chain.
+        off = model.chain_offsets
+        if off.ndim == 3 and math.prod(lead) >= _UNROLLED_MIN:
+            # joint first: the product reads it as column-major matrices, bit for bit the same
+            coef = np.empty((N_THORACIC, 3, 2) + lead)
+            _phasor_coefficients(model, tp, coef)
+            v = np.matmul(coef.reshape(N_THORACIC, 3, -1).transpose(1, 2, 0), off)  # (3, 2 ..., 3)
+            v = np.moveaxis(v.reshape((3, 2) + lead + (3,)), -1, 0)  # xyz, chain, [V1, V2], ...
+            r_rolled = rp.take(_ROLLS, axis=0)
+            v2_rolled = v[:, :, 1].take(_ZXY_YZX, axis=0)
+            return model.planar_offset_sums(len(lead)) + shared_axis_turns(
+                r_rolled, np.concatenate([v[:, :, 0], v2_rolled]))
         coef = np.empty((3,) + lead + (2, N_THORACIC))  # chain first, for one product per chain
         cz = coef.transpose(tuple(range(1, len(lead) + 1)) + (0, len(lead) + 1, len(lead) + 2))  # chain third last
         if math.prod(lead) < _UNROLLED_MIN:
@@ -264,8 +275,8 @@ def _chain_sums(model: SpineModel, rp: np.ndarray, phasors: bool | None = None) 
             cz[..., 0, :] = s2 * z.real  # sin(k t) / t
             cz[..., 1, :] = 0.5 * s2 * s2  # (1 - cos(k t)) / t^2
         else:
-            _phasor_coefficients(model, tp, np.moveaxis(coef, -1, 0))
-        off = model.chain_offsets
+            n = coef.ndim
+            _phasor_coefficients(model, tp, coef.transpose((n - 1, 0, n - 2) + tuple(range(1, n - 2))))
         if off.ndim == 3:
             v = np.matmul(coef.reshape(3, -1, N_THORACIC), off).reshape((3,) + lead + (6,))  # chain first
             v_parts = v.transpose((len(lead) + 1, 0) + tuple(range(1, len(lead) + 1)))
@@ -291,7 +302,7 @@ _PHASOR_CHAIN_NO_PAD = np.array([0, 1] + [2] * len(CERVICAL))
 
 
 def _phasor_coefficients(model: SpineModel, t: np.ndarray, coef: np.ndarray) -> None:
-    """The phasor path's coefficients into coef (12, 3, ..., 2) (joint first, a view), for
+    """The phasor path's coefficients into coef (12, 3, 2, ...) (joint first, maybe a view), for
     the chains' angles t (3, ...): what np.cumprod of e^(i t step) and the products after
     it give, bit for bit (a complex product's parts as np.cumprod computes them; cos and sin
     as np.exp computes e^(i a)), with the points on the last axis."""
@@ -319,8 +330,8 @@ def _phasor_coefficients(model: SpineModel, t: np.ndarray, coef: np.ndarray) -> 
         z[N_LUMBAR:, 0] = 0.0
         z[nc:, 2] = 0.0
     s2 = zi * (2.0 / t)  # 2 sin(k t / 2) / t
-    np.multiply(s2, zr, out=coef[..., 0])  # sin(k t) / t
-    np.multiply(0.5 * s2, s2, out=coef[..., 1])  # (1 - cos(k t)) / t^2
+    np.multiply(s2, zr, out=coef[:, :, 0])  # sin(k t) / t
+    np.multiply(0.5 * s2, s2, out=coef[:, :, 1])  # (1 - cos(k t)) / t^2
 
 
 def _rotvec_of_unit_quat(q: np.ndarray) -> np.ndarray:
