@@ -325,13 +325,15 @@ def _phasor_coefficients(model: SpineModel, t: np.ndarray, coef: np.ndarray) -> 
             np.multiply(ar, bi, out=zi[k, ch])
             np.multiply(ai, br, out=o)
             zi[k, ch] += o
+    inv = 2.0 / t
+    # each chain's joints: the lumbar and thoracic ones, the thoracic chain's last ones, the neck's
+    for k, ch in ((slice(0, N_LUMBAR), slice(0, 2)), (slice(N_LUMBAR, None), slice(1, 2)), (slice(0, nc), slice(2, 3))):
+        s2 = zi[k, ch] * inv[ch]  # 2 sin(k t / 2) / t
+        np.multiply(s2, zr[k, ch], out=coef[k, ch, 0])  # sin(k t) / t
+        np.multiply(0.5 * s2, s2, out=coef[k, ch, 1])  # (1 - cos(k t)) / t^2
     # past a chain's end: zero, as good as any finite value against its zero offsets
-    for z in (zr, zi):
-        z[N_LUMBAR:, 0] = 0.0
-        z[nc:, 2] = 0.0
-    s2 = zi * (2.0 / t)  # 2 sin(k t / 2) / t
-    np.multiply(s2, zr, out=coef[:, :, 0])  # sin(k t) / t
-    np.multiply(0.5 * s2, s2, out=coef[:, :, 1])  # (1 - cos(k t)) / t^2
+    coef[N_LUMBAR:, 0] = 0.0
+    coef[nc:, 2] = 0.0
 
 
 def _rotvec_of_unit_quat(q: np.ndarray) -> np.ndarray:
