@@ -231,6 +231,16 @@ def _planar(a: np.ndarray) -> np.ndarray:
     return a.transpose(_PLANAR[a.ndim])
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b (3, ...) for vectors a, b (3, ...) (broadcasting), component by component: what
+    transforms.cross computes, without the rolled copies (for many points)."""
+    out = np.empty((3,) + np.broadcast_shapes(a.shape[1:], b.shape[1:]))
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        np.multiply(a[j], b[k], out=out[i])
+        out[i] -= a[k] * b[j]
+    return out
+
+
 def _rodrigues_sums(model: SpineModel, r: np.ndarray) -> np.ndarray:
     """:func:`_chain_sums` for rotation vectors r (..., 3, 3) (chain, xyz); returns the sums
     planar, (3, 3, ...) (xyz, chain)."""
@@ -257,15 +267,16 @@ def _chain_sums(model: SpineModel, rp: np.ndarray, phasors: bool | None = None) 
         # (a few distinct sines per point instead of 2 n), then one matrix product per chain.
         off = model.chain_offsets
         if off.ndim == 3 and math.prod(lead) >= _UNROLLED_MIN:
-            # joint first: the product reads it as column-major matrices, bit for bit the same
+            # joint first: the products read it as column-major matrices, each chain's own
+            # joints only (its zero-padded ones add exact zeros): bit for bit the same
             coef = np.empty((N_THORACIC, 3, 2) + lead)
-            _phasor_coefficients(model, tp, coef)
-            v = np.matmul(coef.reshape(N_THORACIC, 3, -1).transpose(1, 2, 0), off)  # (3, 2 ..., 3)
+            _phasor_coefficients(model, tp, coef, pad=False)
+            a = coef.reshape(N_THORACIC, 3, -1).transpose(1, 2, 0)
+            v = np.empty((3, a.shape[1], 3))
+            for c, n in enumerate(_CHAIN_JOINTS):
+                np.matmul(a[c, :, :n], off[c, :n], out=v[c])  # (2 ..., 3)
             v = np.moveaxis(v.reshape((3, 2) + lead + (3,)), -1, 0)  # xyz, chain, [V1, V2], ...
-            r_rolled = rp.take(_ROLLS, axis=0)
-            v2_rolled = v[:, :, 1].take(_ZXY_YZX, axis=0)
-            return model.planar_offset_sums(len(lead)) + shared_axis_turns(
-                r_rolled, np.concatenate([v[:, :, 0], v2_rolled]))
+            return model.planar_offset_sums(len(lead)) + _cross(rp, v[:, :, 0] + _cross(rp, v[:, :, 1]))
         coef = np.empty((3,) + lead + (2, N_THORACIC))  # chain first, for one product per chain
         cz = coef.transpose(tuple(range(1, len(lead) + 1)) + (0, len(lead) + 1, len(lead) + 2))  # chain third last
         if math.prod(lead) < _UNROLLED_MIN:
@@ -298,14 +309,16 @@ def _norm3(v: np.ndarray, in_order: bool) -> np.ndarray:
 # axis last (np.cumprod over the joints' axis, and its complex exponentials, cost more)
 _UNROLLED_MIN = 600
 # the phasor steps' chains without the padding step, and each chain's joints
+_CHAIN_JOINTS = (N_LUMBAR, N_THORACIC, len(CERVICAL))
 _PHASOR_CHAIN_NO_PAD = np.array([0, 1] + [2] * len(CERVICAL))
 
 
-def _phasor_coefficients(model: SpineModel, t: np.ndarray, coef: np.ndarray) -> None:
+def _phasor_coefficients(model: SpineModel, t: np.ndarray, coef: np.ndarray, pad: bool = True) -> None:
     """The phasor path's coefficients into coef (12, 3, 2, ...) (joint first, maybe a view), for
     the chains' angles t (3, ...): what np.cumprod of e^(i t step) and the products after
     it give, bit for bit (a complex product's parts as np.cumprod computes them; cos and sin
-    as np.exp computes e^(i a)), with the points on the last axis."""
+    as np.exp computes e^(i a)), with the points on the last axis; past a chain's joints zero
+    (pad) or left unset."""
     a = t.take(_PHASOR_CHAIN_NO_PAD, axis=0) * model.phasor_half_steps.reshape((-1,) + (1,) * (t.ndim - 1))
     c, s = np.cos(a), np.sin(a)  # the steps: lumbar, thoracic (each joint's), then the cervical joints'
     lead = t.shape[1:]
@@ -331,9 +344,9 @@ def _phasor_coefficients(model: SpineModel, t: np.ndarray, coef: np.ndarray) -> 
         s2 = zi[k, ch] * inv[ch]  # 2 sin(k t / 2) / t
         np.multiply(s2, zr[k, ch], out=coef[k, ch, 0])  # sin(k t) / t
         np.multiply(0.5 * s2, s2, out=coef[k, ch, 1])  # (1 - cos(k t)) / t^2
-    # past a chain's end: zero, as good as any finite value against its zero offsets
-    coef[N_LUMBAR:, 0] = 0.0
-    coef[nc:, 2] = 0.0
+    if pad:  # past a chain's end: zero, as good as any finite value against its zero offsets
+        coef[N_LUMBAR:, 0] = 0.0
+        coef[nc:, 2] = 0.0
 
 
 def _rotvec_of_unit_quat(q: np.ndarray) -> np.ndarray:
@@ -422,10 +435,16 @@ def _chain_points(model: SpineModel, trunk: np.ndarray, head_rel_q: np.ndarray, 
         nq = _quat_multiply_large(q_vt1 * _CONJ.reshape((4,) + (1,) * len(lead)), components_first(head_rel_q))
     neck = _planar_rotvec(nq, head_factors is not None)  # (3, ...)
     r[:, 2] = neck
-    sums = _chain_sums(model, r, phasors).reshape((9,) + lead)  # xyz, then lumbar, thoracic, neck
+    sums = _chain_sums(model, r, phasors)  # xyz, then lumbar, thoracic, neck
     # the thoracic sum turned from vl1's frame, the neck's from vt1's: w + 2 u x (c w + u x w)
     # for the quaternions (c, u) of vl1 / vl5 and vt1 / vl5
     q[:4, 1] = q_vt1
+    if math.prod(lead) >= _UNROLLED_MIN:
+        w = sums[:, 1:]
+        turned = w + 2.0 * _cross(q[1:4], q[0] * w + _cross(q[1:4], w))
+        to_vt1 = sums[:, 0] + turned[:, 0]
+        return to_vt1 + turned[:, 1], to_vt1, q_vt1, neck
+    sums = sums.reshape((9,) + lead)
     u = q.reshape((14,) + lead).take(_U_PARTS, axis=0).reshape((3, 3, 2) + lead)  # u yzx, u zxy, c
     w = sums.take(_W_PARTS, axis=0).reshape((3, 3, 2) + lead)  # w, w zxy, w yzx
     inner = (u[2] * w[0] + (u[0] * w[1] - u[1] * w[2])).take(_ZXY_YZX, axis=0)
