@@ -426,11 +426,11 @@ def _chain_points(model: SpineModel, trunk: np.ndarray, head_rel_q: np.ndarray, 
     if 4 * t.size <= _SMALL if few is None else few:  # transforms.quat_multiply's bound: both factors' entries
         np.negative(q[1:4], out=q[4:])
         g = q.reshape((14,) + lead).take(_QM_GATHER, axis=0)
-        q_vt1 = (g[:16] * g[16:]).reshape((4, 4) + lead).sum(axis=1)  # (4, ...)
+        q_vt1 = np.add.reduce((g[:16] * g[16:]).reshape((4, 4) + lead), axis=1)  # (4, ...)
     else:
         q_vt1 = _quat_multiply_large(q[:4, 0], q[:4, 1])
     if head_factors is not None:
-        nq = (q_vt1.take(_QM_A.ravel(), axis=0).reshape((4, 4) + lead) * head_factors).sum(axis=1)
+        nq = np.add.reduce(q_vt1.take(_QM_A.ravel(), axis=0).reshape((4, 4) + lead) * head_factors, axis=1)
     else:
         nq = _quat_multiply_large(q_vt1 * _CONJ.reshape((4,) + (1,) * len(lead)), components_first(head_rel_q))
     neck = _planar_rotvec(nq, head_factors is not None)  # (3, ...)
@@ -542,7 +542,7 @@ def solve_spine_natural(
     # retried at a quarter of its length.
     r, kept = residual(x + _PROBES)  # (5, B, 5)
     r0 = r[0]
-    rr = (r0**2).sum(axis=-1)
+    rr = np.add.reduce(r0**2, axis=-1)
     scale = np.ones((b, 1))
     for i in range(p.iterations):
         jac = ((r[1:] - r0) / _EPS).transpose(1, 2, 0)  # (B, 5, 4)
@@ -551,15 +551,14 @@ def solve_spine_natural(
         x_new = x + scale * step
         last = i + 1 == p.iterations
         r_new, new = residual(x_new[None] if last else x_new + _PROBES)
-        rr_new = (r_new[0] ** 2).sum(axis=-1)
+        rr_new = np.add.reduce(r_new[0] ** 2, axis=-1)
         improved = rr_new < rr
         keep = improved[:, None]
-        x = np.where(keep, x_new, x)
-        kept = np.where(improved, new, kept)
+        np.copyto(x, x_new, where=keep)
+        np.copyto(kept, new, where=improved)
         if not last:
-            r = np.where(keep, r_new, r)
-            r0 = r[0]
-            rr = np.where(improved, rr_new, rr)
+            np.copyto(r, r_new, where=keep)  # (r0 is r's view)
+            np.copyto(rr, rr_new, where=improved)
             scale = np.where(keep, 1.0, 0.25 * scale)
 
     trunk = rotvecs(x)
