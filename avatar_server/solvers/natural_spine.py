@@ -308,7 +308,7 @@ def _norm3(v: np.ndarray, in_order: bool) -> np.ndarray:
 # From this many points on, the phasor path runs its products joint by joint, the points'
 # axis last (np.cumprod over the joints' axis, and its complex exponentials, cost more)
 _UNROLLED_MIN = 600
-# the phasor steps' chains without the padding step, and each chain's joints
+# each chain's joints, and the phasor steps' chains without the padding step
 _CHAIN_JOINTS = (N_LUMBAR, N_THORACIC, len(CERVICAL))
 _PHASOR_CHAIN_NO_PAD = np.array([0, 1] + [2] * len(CERVICAL))
 
@@ -328,9 +328,11 @@ def _phasor_coefficients(model: SpineModel, t: np.ndarray, coef: np.ndarray, pad
     zr[0], zi[0] = c[:3], s[:3]
     tmp = np.empty((2,) + lead)
     for k in range(1, N_THORACIC):
-        # the lumbar (while it runs) and thoracic chains, then the neck (while it runs)
-        for ch, st in ((slice(0 if k < N_LUMBAR else 1, 2), slice(0 if k < N_LUMBAR else 1, 2)),
-                       (slice(2, 3), slice(2 + k, 3 + k)))[:1 if k >= nc else 2]:
+        trunk = slice(0 if k < N_LUMBAR else 1, 2)  # the lumbar and thoracic chains: one step each
+        runs = [(trunk, trunk)]  # (chains, their steps)
+        if k < nc:
+            runs.append((slice(2, 3), slice(2 + k, 3 + k)))  # the neck: its joint's own step
+        for ch, st in runs:
             ar, ai, br, bi, o = zr[k - 1, ch], zi[k - 1, ch], c[st], s[st], tmp[:ch.stop - ch.start]
             np.multiply(ar, br, out=zr[k, ch])
             np.multiply(ai, bi, out=o)
