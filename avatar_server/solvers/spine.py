@@ -164,13 +164,8 @@ def shared_axis_turns(r_rolled: np.ndarray, v_parts: np.ndarray) -> np.ndarray:
 
 
 def shared_axis_sums(r: np.ndarray, v: np.ndarray, offset_sums: np.ndarray) -> np.ndarray:
-    """O + r x (V1 + r x V2) for rotation vectors r (..., 3), v = [V1, V2] (..., 2, 3) (the
-    same leading axes), offset sums O broadcasting against (..., 3). The result is laid out
-    components first in memory, as transforms.cross lays out a few vectors' products (the
-    order a later sum over its components adds in follows the layout)."""
-    r_rolled = components_first(r).take(_ROLLS, axis=0)
-    v_parts = components_first(v.reshape(v.shape[:-2] + (6,))).take(_V_PARTS, axis=0)
-    return offset_sums + components_last(shared_axis_turns(r_rolled, v_parts))
+    """O + r x (V1 + r x V2) for rotation vectors r (..., 3), v = [V1, V2] (..., 2, 3)."""
+    return offset_sums + cross(r, v[..., 0, :] + cross(r, v[..., 1, :]))
 
 
 def turn_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
