@@ -27,12 +27,14 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from avatar_server.calibration import stack_mounts  # noqa: E402
 from avatar_server.daemon.scene import LatestInput  # noqa: E402
 from avatar_server.offline import bundled_recordings_dir, solver_inputs  # noqa: E402
 from avatar_server.recording.format import read_recording  # noqa: E402
 from avatar_server.sensors import Role, SensorFrames, SensorSample  # noqa: E402
 from avatar_server.skeleton import BodyDimensions, build_skeleton, forward_kinematics  # noqa: E402
 from avatar_server.solvers import natural as natural_mod  # noqa: E402
+from avatar_server.solvers.batch import SkeletonBatch  # noqa: E402
 from avatar_server.solvers.natural import NaturalSolver  # noqa: E402
 from avatar_server.wire import BatchEncoder, assemble_frame_message  # noqa: E402
 
@@ -100,7 +102,7 @@ def profile(b: int, ticks: int, hetero: bool) -> dict[str, float]:
     if hetero:
         skels = [build_skeleton(replace(rec.header.body or BodyDimensions(), height=1.5 + 0.4 * k / max(b - 1, 1)))
                  for k in range(b)]
-        solver = NaturalSolver(skels, [mounts] * b, rec.header.floor_y_m)
+        solver = NaturalSolver(SkeletonBatch(skels), stack_mounts([mounts] * b), rec.header.floor_y_m)
     else:
         skels = [skel] * b
         solver = NaturalSolver(skel, mounts, rec.header.floor_y_m)

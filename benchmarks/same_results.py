@@ -71,7 +71,8 @@ def run() -> dict[str, np.ndarray]:
     rng = np.random.default_rng(3)
     for path in sorted(bundled_recordings_dir().glob("*.avrec")):
         rec = read_recording(path)
-        fr = spoil(rec.frames(), rng)
+        clean = rec.frames()
+        fr = spoil(clean, rng)
         skel, mounts = solver_inputs(rec.header)
         n = len(fr)
         for name in ("natural", "paper"):
@@ -80,7 +81,8 @@ def run() -> dict[str, np.ndarray]:
                 starts = (37 * np.arange(b)) % n
                 acc: dict[str, list] = {}
                 for i in range(ticks):
-                    pose = solver.solve(take(fr, (starts + 150 + 3 * i) % n))
+                    # the first tick clean: a solver needs one valid sample of each sensor to start
+                    pose = solver.solve(take(clean if i == 0 else fr, (starts + 150 + 3 * i) % n))
                     one: dict[str, np.ndarray] = {}
                     pose_arrays("x", pose, skel, one)
                     for k, v in one.items():
