@@ -131,8 +131,57 @@ class BothHands:
     def curl_axes(self) -> tuple[np.ndarray, np.ndarray]:
         return _curl(self.axes)
 
+    @cached_property
+    def distinct_angles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The joints' angles follow few distinct rules (side and kind of joint): each rule's
+        relaxed angle (U,), curl (U,) and side (U,), and the rule of each entry of the joints'
+        matrices (9 N,)."""
+        rules, which = np.unique(np.stack([self.relaxed_rad, self.curl_rad, self.side_of_joint]), axis=1,
+                                 return_inverse=True)
+        return rules[0], rules[1], rules[2].astype(int), np.repeat(which.ravel(), 9)
+
+    @cached_property
+    def flat_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """[axis]x, [axis]x^2 and the identity of every joint (:func:`_curl`), row-major
+        entries of the joints in turn: (..., 9 N)."""
+        k, k2 = self.curl_axes
+        n = len(self.joints)
+        return k.reshape(k.shape[:-3] + (9 * n,)), k2.reshape(k2.shape[:-3] + (9 * n,)), np.tile(_EYE3.ravel(), n)
+
+    @cached_property
+    def runs(self) -> tuple[tuple[int, int, int], ...]:
+        """(skeleton index of the first joint, first, end) of each run of consecutive joint
+        indices, first and end as positions in :attr:`joints`."""
+        cut = np.flatnonzero(np.diff(self.joints) != 1) + 1
+        edges = [0, *cut.tolist(), len(self.joints)]
+        return tuple((int(self.joints[a]), a, b) for a, b in zip(edges[:-1], edges[1:], strict=True))
+
+
+# From this many avatars on, solve_both_hands takes the sines once per distinct angle (a
+# quarter of the joints) and writes each run of joints in place, entry by entry (a long
+# inner loop: numpy broadcasts over the 3 x 3 matrices' short axes slowly); below, the
+# fewer numpy calls of the plain way pay more.
+_MANY_AVATARS = 12
+
 
 def solve_both_hands(hands: BothHands, grip: np.ndarray, local_rot: np.ndarray) -> None:
     """:func:`solve_fingers` for both hands at once; grip (B, 2) in 0..1, left then right."""
-    angle = hands.relaxed_rad + _grip(grip) @ hands.curl_by_side  # (B, N): one non-zero term per joint
-    local_rot[:, hands.joints] = _rotations(*hands.curl_axes, angle)
+    g = _grip(grip)
+    if len(g) < _MANY_AVATARS or local_rot.strides[-3:] != tuple(np.array([9, 3, 1]) * local_rot.itemsize):
+        angle = hands.relaxed_rad + g @ hands.curl_by_side  # (B, N): one non-zero term per joint
+        local_rot[:, hands.joints] = _rotations(*hands.curl_axes, angle)
+        return
+    relaxed, curl, side, rule = hands.distinct_angles
+    angle = relaxed + g[:, side] * curl  # (B, U): the sums above (the other side's term is 0)
+    sin, vers = np.sin(angle), 1.0 - np.cos(angle)
+    k, k2, eye = hands.flat_terms
+    for joint, first, end in hands.runs:
+        # _rotations' I + sin [k]x + (1 - cos) [k]x^2 with the identity added last: it
+        # changes only the diagonal, where [k]x is zero, so every sum rounds alike
+        out = local_rot[:, joint:joint + end - first].reshape(len(g), -1)
+        at = slice(9 * first, 9 * end)
+        np.multiply(sin[:, rule[at]], k[..., at], out=out)
+        term = vers[:, rule[at]]
+        term *= k2[..., at]
+        out += term
+        out += eye[at]

@@ -118,9 +118,32 @@ def rest_shoulder_in_vt1(geom: ArmGeometry) -> np.ndarray:
 # parameter set) and build small matrices by one gather from a vector of their entries.
 
 
+# Above this many elements a sum over a last axis of 3 adds the three components as
+# arrays: numpy's reduction over a short last axis costs several times the additions (same
+# result, bit for bit: the reduction adds them in the same order).
+_SUM3_LARGE = 768
+
+
+def _sum3(p: np.ndarray) -> np.ndarray:
+    """(...) sums over the last axis of p (..., 3)."""
+    if p.size <= _SUM3_LARGE:
+        return p.sum(axis=-1)
+    return p[..., 0] + p[..., 1] + p[..., 2]
+
+
+def _times(v: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """(..., k) products v @ m of rows v (..., S, 3) and one matrix m (3, k), as one product
+    over all rows when there are many: a stacked product runs one matrix product per leading
+    index. Only for S > 1, where that is a matrix-matrix product that rounds as the big one
+    does (S = 1 runs a vector-matrix product, which rounds differently)."""
+    if v.size <= _SUM3_LARGE or v.ndim < 2 or v.shape[-2] < 2:
+        return v @ m
+    return (v.reshape(-1, 3) @ m).reshape(v.shape[:-1] + m.shape[-1:])
+
+
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(..., 1) dot products over the last axis."""
-    return (a * b).sum(axis=-1, keepdims=True)
+    return _sum3(a * b)[..., None]
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -201,7 +224,7 @@ def _rules(p: NaturalArmParams) -> _Rules:
 def _angles(q: np.ndarray, k: _Rules) -> np.ndarray:
     """(..., 3) clavicle elevation, clavicle protraction and elbow swivel (rad) from the
     hand features q (..., 3) (module docstring, rules 1 and 3)."""
-    x = q @ k.features + k.offset + np.minimum(q[..., :1], 0.0) * k.across
+    x = _times(q, k.features) + k.offset + np.minimum(q[..., :1], 0.0) * k.across
     t = _clip((x - k.lo) / k.span, k.clip_lo, k.clip_hi)
     s = t[..., :2]
     return np.concatenate([k.max_rad * (s * s * (3.0 - 2.0 * s)), np.radians(t[..., 2:])], axis=-1)
@@ -253,7 +276,7 @@ def _swivel_frame(singular_dir: tuple[float, float, float]) -> np.ndarray:
 
 def _swivel_u(n: np.ndarray, frame: np.ndarray) -> np.ndarray:
     """(..., 3) unit swivel reference u perpendicular to unit n (..., 3) (:func:`reference_frame`)."""
-    g = n @ frame
+    g = _times(n, frame)
     u = g[..., :3] + g[..., 3:6] * (g[..., 7:] / np.maximum(1.0 + g[..., 6:7], 1e-9))
     return _unit(u - _dot(u, n) * n)
 
@@ -324,30 +347,39 @@ def torso_shape(geom: ArmGeometry, p: NaturalArmParams) -> Torso:
     return Torso(pts, p.torso_half_width * half + p.torso_margin_m, p.torso_half_depth * half + p.torso_margin_m)
 
 
-def _torso_nearest(torso: Torso, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Penetration (..., N) of points x (..., N, 3) into the capsule (as :func:`torso_depth`)
-    and the nearest point's offset from the centre line in units of the semi-axes (..., N, 3)."""
-    a, ab, ab2, scale = torso.segments
+def _torso_nearest(segments: tuple[np.ndarray, ...], x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Penetration (..., N) of points x (..., N, 3) into the capsule of ``segments``
+    (:attr:`Torso.segments`, as :func:`torso_depth`) and the nearest point's offset from the
+    centre line in units of the semi-axes (..., N, 3)."""
+    a, ab, ab2, scale = segments
     rel = x[..., None, :] - a  # (..., N, S, 3)
-    t = _clip(np.sum(rel * ab, axis=-1) / ab2, 0.0, 1.0)
+    t = _clip(_sum3(rel * ab) / ab2, 0.0, 1.0)
     v = (rel - t[..., None] * ab) * scale
-    d2 = np.sum(v * v, axis=-1)
+    d2 = _sum3(v * v)
     # the nearest segment of each point, as indices into the flattened (points, segments)
     k = d2.argmin(axis=-1).ravel() + np.arange(0, d2.size, d2.shape[-1])
     depth = 1.0 - np.sqrt(d2.reshape(-1).take(k).reshape(d2.shape[:-1]))
     return depth, v.reshape(-1, 3).take(k, axis=0).reshape(d2.shape[:-1] + (3,))
 
 
-def _torso_normal(torso: Torso, offset: np.ndarray) -> np.ndarray:
+def _torso_normal(segments: tuple[np.ndarray, ...], offset: np.ndarray) -> np.ndarray:
     """The capsule's outward normal at a nearest point's offset (from :func:`_torso_nearest`)."""
-    return _unit(offset * torso.segments[3][..., 0, :])
+    return _unit(offset * segments[3][..., 0, :])
 
 
 def torso_depth(torso: Torso, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Penetration (>0 inside, in units of the semi-axes) of points x (..., N, 3) into the
     capsule (one for all, or row n's for x[..., n, :]), and the outward normal there."""
-    depth, offset = _torso_nearest(torso, np.asarray(x, dtype=float))
-    return depth, _torso_normal(torso, offset)
+    depth, offset = _torso_nearest(torso.segments, np.asarray(x, dtype=float))
+    return depth, _torso_normal(torso.segments, offset)
+
+
+# From this many arms on, avoid_torso works with the components first and the arms last (long
+# inner loops: numpy loops over a short last axis slowly), and its steps after the first
+# visit only the arms the step before pushed (in a crowd a few percent): an arm left alone
+# keeps its elbow direction, so it stays outside (the direction is still made unit again
+# each step, as for every arm). The same arithmetic either way, bit for bit.
+_MANY_ARMS = 64
 
 
 def avoid_torso(torso: Torso, sh: np.ndarray, wrist: np.ndarray, n: np.ndarray, along: np.ndarray,
@@ -356,9 +388,23 @@ def avoid_torso(torso: Torso, sh: np.ndarray, wrist: np.ndarray, n: np.ndarray, 
     The push fades out as the arm straightens (radius -> 0), where turning the elbow
     about the axis no longer moves it: no fast upper-arm roll for nothing. Points (..., 3),
     along and radius (...,)."""
-    gain = AVOID_GAIN * (radius / (radius + AVOID_RADIUS_M))[..., None]
-    radius = radius[..., None]
+    gain = AVOID_GAIN * (radius / (radius + AVOID_RADIUS_M))
     centre = sh + along[..., None] * n
+    if e.size >= 3 * _MANY_ARMS:
+        arms = e.shape[:-1]
+
+        def arms_last(v: np.ndarray, core: tuple[int, ...] = (3,)) -> np.ndarray:
+            v = np.broadcast_to(v, arms + core).reshape((-1,) + core)
+            return np.ascontiguousarray(np.moveaxis(v, 0, -1))
+
+        a, ab, ab2, scale = torso.segments
+        seg = (arms_last(a, a.shape[-2:]), arms_last(ab, ab.shape[-2:]), arms_last(ab2, ab2.shape[-1:]),
+               arms_last(scale[..., 0, :]))
+        out = _avoid_many(seg, arms_last(centre), arms_last(wrist), arms_last(n), arms_last(radius, ()),
+                          arms_last(gain, ()), arms_last(e), steps)
+        return np.ascontiguousarray(out.T).reshape(e.shape)
+    gain, radius = gain[..., None], radius[..., None]
+    seg = torso.segments
     # step one also asks for the circle's centre (the push's second direction, "away")
     x = np.empty((3,) + e.shape)
     x[2] = centre
@@ -366,16 +412,62 @@ def avoid_torso(torso: Torso, sh: np.ndarray, wrist: np.ndarray, n: np.ndarray, 
     for _ in range(steps):
         np.add(centre, radius * e, out=x[0])
         np.multiply(0.5, x[0] + wrist, out=x[1])
-        depth, offset = _torso_nearest(torso, x)
+        depth, offset = _torso_nearest(seg, x)
         if (depth[:2] <= 0.0).all():  # no push, now or in a later step (e stays put)
             break
-        normal = _torso_normal(torso, offset)
+        normal = _torso_normal(seg, offset)
         if away is None:
             away, x = normal[2], x[:2]
         push = np.maximum(depth[:2], 0.0)[..., None] * (normal[:2] + away)
         e = e + gain * (push[0] + push[1])
         e = _unit(e - _dot(e, n) * n)
     return e
+
+
+def _avoid_many(seg: tuple[np.ndarray, ...], centre: np.ndarray, wrist: np.ndarray, n: np.ndarray,
+                radius: np.ndarray, gain: np.ndarray, e: np.ndarray, steps: int) -> np.ndarray:
+    """:func:`avoid_torso` for R arms, arms last: points and directions (3, R), radius and
+    gain (R,), the torso segments of each arm (:func:`_nearest_arms_last`); returns e (3, R)."""
+    visit = np.arange(e.shape[-1])  # the arms this step visits
+    away = None
+    for _ in range(steps):
+        elbow = centre + radius * e[:, visit]
+        depth, nearest, offsets = _nearest_arms_last(seg, np.stack([elbow, 0.5 * (elbow + wrist)]))
+        inside = depth > 0.0
+        keep = inside[0] | inside[1]
+        if not keep.any():  # no push, now or in a later step (e stays put)
+            break
+        # from here on only the arms pushed now: their points' normals, and the next step
+        visit, centre, wrist, radius, gain = visit[keep], centre[:, keep], wrist[:, keep], radius[keep], gain[keep]
+        seg = tuple(s[..., keep] for s in seg)
+        if away is None:
+            away = _normal_arms_last(seg, *_nearest_arms_last(seg, centre[None])[1:])[0]
+        else:
+            away = away[:, keep]
+        normal = _normal_arms_last(seg, nearest[:, keep], offsets[..., keep])
+        push = np.maximum(depth[:, keep], 0.0)[:, None] * (normal + away)
+        e[:, visit] += gain * (push[0] + push[1])
+        e = e - (e[0] * n[0] + e[1] * n[1] + e[2] * n[2]) * n
+        e = e / np.maximum(np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]), EPS)
+    return e
+
+
+def _nearest_arms_last(seg: tuple[np.ndarray, ...], x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_torso_nearest` arms last: points x (P, 3, R) and each arm's capsule, seg =
+    (a, ab (S, 3, R), |ab|^2 (S, R), 1 / semi-axes (3, R)) for S segments. Returns the
+    penetration (P, R), the nearest segment (P, R) and the offsets from every segment (P, S, 3, R)."""
+    a, ab, ab2, scale = seg
+    rel = x[:, None] - a
+    t = _clip((rel[:, :, 0] * ab[:, 0] + rel[:, :, 1] * ab[:, 1] + rel[:, :, 2] * ab[:, 2]) / ab2, 0.0, 1.0)
+    v = (rel - t[:, :, None] * ab) * scale
+    d2 = v[:, :, 0] * v[:, :, 0] + v[:, :, 1] * v[:, :, 1] + v[:, :, 2] * v[:, :, 2]
+    return 1.0 - np.sqrt(d2.min(axis=1)), d2.argmin(axis=1), v
+
+
+def _normal_arms_last(seg: tuple[np.ndarray, ...], nearest: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(P, 3, R) outward normals at the nearest points (from :func:`_nearest_arms_last`)."""
+    v = np.take_along_axis(offsets, nearest[:, None, None], axis=1)[:, 0] * seg[3]
+    return v / np.maximum(np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2]), EPS)[:, None]
 
 
 @dataclass(frozen=True)
@@ -508,7 +600,7 @@ def _solve_rows(rows: ArmRows, vt1_rot: np.ndarray, vt1_pos: np.ndarray, wrist_t
     acro_sh = bones[..., 1, :] + bones[..., 2, :]
     sh = (bones[..., 0, :] + (clav @ acro_sh[..., None])[..., 0]) * m
     w = wr - sh
-    dist = np.sqrt(np.sum(w * w, axis=-1))
+    dist = np.sqrt(_sum3(w * w))
     n = np.where(dist[..., None] > 1e-9, w / np.maximum(dist, 1e-12)[..., None], np.array([0.0, -1.0, 0.0]))
     # elbow flexion: chains.hinge_angle_for_reach with the rows' constants
     uu, ll, exfx, r, phi0 = rows.hinge
@@ -519,8 +611,8 @@ def _solve_rows(rows: ArmRows, vt1_rot: np.ndarray, vt1_pos: np.ndarray, wrist_t
     elbow = _RX_ONE + cf * _RX_COS + sf * _RX_SIN
     upper = rows.upper
     w0 = upper + (elbow @ rows.lower[..., None])[..., 0]  # the bent arm's wrist, shoulder frame
-    d0 = np.sqrt(np.sum(w0 * w0, axis=-1))
-    along = np.sum(w0 * upper, axis=-1) / d0
+    d0 = np.sqrt(_sum3(w0 * w0))
+    along = _sum3(w0 * upper) / d0
     radius = np.sqrt(np.maximum(uu - along**2, 0.0))
     # elbow direction: swivel about n from the reference, forearm roll, torso
     n_cross = _skew(n)
