@@ -329,6 +329,26 @@ class Torso:
         ab = self.points[..., 1:, :] - a
         return a, ab, np.sum(ab * ab, axis=-1), np.concatenate([1.0 / hw, 1.0 / hw, 1.0 / hd], axis=-1)[..., None, :]
 
+    @cached_property
+    def _by_arms(self) -> dict:
+        return {}
+
+    def segments_arms_last(self, arms: tuple[int, ...]) -> tuple[np.ndarray, ...]:
+        """:attr:`segments` of each of the arms of shape ``arms`` (the capsule's rows broadcast
+        against it), arms last: a and ab (K-1, 3, R), |ab|^2 (K-1, R), 1 / semi-axes (3, R)."""
+        if arms not in self._by_arms:
+            a, ab, ab2, scale = self.segments
+            self._by_arms[arms] = (_arms_last(a, arms, a.shape[-2:]), _arms_last(ab, arms, ab.shape[-2:]),
+                                   _arms_last(ab2, arms, ab2.shape[-1:]), _arms_last(scale[..., 0, :], arms))
+        return self._by_arms[arms]
+
+
+def _arms_last(v: np.ndarray, arms: tuple[int, ...], core: tuple[int, ...] = (3,)) -> np.ndarray:
+    """v (..., *core), broadcast to the arms' shape, as a contiguous (*core, R) array of the
+    R arms."""
+    v = np.broadcast_to(v, arms + core).reshape((-1,) + core)
+    return np.ascontiguousarray(np.moveaxis(v, 0, -1))
+
 
 def torso_shape(geom: ArmGeometry, p: NaturalArmParams) -> Torso:
     """The torso capsule from the skeleton's rest spine (vt1 .. vl5 and the hips)."""
@@ -392,16 +412,8 @@ def avoid_torso(torso: Torso, sh: np.ndarray, wrist: np.ndarray, n: np.ndarray, 
     centre = sh + along[..., None] * n
     if e.size >= 3 * _MANY_ARMS:
         arms = e.shape[:-1]
-
-        def arms_last(v: np.ndarray, core: tuple[int, ...] = (3,)) -> np.ndarray:
-            v = np.broadcast_to(v, arms + core).reshape((-1,) + core)
-            return np.ascontiguousarray(np.moveaxis(v, 0, -1))
-
-        a, ab, ab2, scale = torso.segments
-        seg = (arms_last(a, a.shape[-2:]), arms_last(ab, ab.shape[-2:]), arms_last(ab2, ab2.shape[-1:]),
-               arms_last(scale[..., 0, :]))
-        out = _avoid_many(seg, arms_last(centre), arms_last(wrist), arms_last(n), arms_last(radius, ()),
-                          arms_last(gain, ()), arms_last(e), steps)
+        out = _avoid_many(torso.segments_arms_last(arms), *(_arms_last(v, arms) for v in (centre, wrist, n)),
+                          _arms_last(radius, arms, ()), _arms_last(gain, arms, ()), _arms_last(e, arms), steps)
         return np.ascontiguousarray(out.T).reshape(e.shape)
     gain, radius = gain[..., None], radius[..., None]
     seg = torso.segments
@@ -432,7 +444,7 @@ def _avoid_many(seg: tuple[np.ndarray, ...], centre: np.ndarray, wrist: np.ndarr
     away = None
     for _ in range(steps):
         elbow = centre + radius * e[:, visit]
-        depth, nearest, offsets = _nearest_arms_last(seg, np.stack([elbow, 0.5 * (elbow + wrist)]))
+        depth, d2, offsets = _nearest_arms_last(seg, np.stack([elbow, 0.5 * (elbow + wrist)]))
         inside = depth > 0.0
         keep = inside[0] | inside[1]
         if not keep.any():  # no push, now or in a later step (e stays put)
@@ -444,7 +456,7 @@ def _avoid_many(seg: tuple[np.ndarray, ...], centre: np.ndarray, wrist: np.ndarr
             away = _normal_arms_last(seg, *_nearest_arms_last(seg, centre[None])[1:])[0]
         else:
             away = away[:, keep]
-        normal = _normal_arms_last(seg, nearest[:, keep], offsets[..., keep])
+        normal = _normal_arms_last(seg, d2[..., keep], offsets[..., keep])
         push = np.maximum(depth[:, keep], 0.0)[:, None] * (normal + away)
         e[:, visit] += gain * (push[0] + push[1])
         e = e - (e[0] * n[0] + e[1] * n[1] + e[2] * n[2]) * n
@@ -455,18 +467,20 @@ def _avoid_many(seg: tuple[np.ndarray, ...], centre: np.ndarray, wrist: np.ndarr
 def _nearest_arms_last(seg: tuple[np.ndarray, ...], x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`_torso_nearest` arms last: points x (P, 3, R) and each arm's capsule, seg =
     (a, ab (S, 3, R), |ab|^2 (S, R), 1 / semi-axes (3, R)) for S segments. Returns the
-    penetration (P, R), the nearest segment (P, R) and the offsets from every segment (P, S, 3, R)."""
+    penetration (P, R), the squared distances (P, S, R) and the offsets (P, S, 3, R) from
+    every segment (in units of the semi-axes)."""
     a, ab, ab2, scale = seg
     rel = x[:, None] - a
     t = _clip((rel[:, :, 0] * ab[:, 0] + rel[:, :, 1] * ab[:, 1] + rel[:, :, 2] * ab[:, 2]) / ab2, 0.0, 1.0)
     v = (rel - t[:, :, None] * ab) * scale
     d2 = v[:, :, 0] * v[:, :, 0] + v[:, :, 1] * v[:, :, 1] + v[:, :, 2] * v[:, :, 2]
-    return 1.0 - np.sqrt(d2.min(axis=1)), d2.argmin(axis=1), v
+    return 1.0 - np.sqrt(d2.min(axis=1)), d2, v
 
 
-def _normal_arms_last(seg: tuple[np.ndarray, ...], nearest: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """(P, 3, R) outward normals at the nearest points (from :func:`_nearest_arms_last`)."""
-    v = np.take_along_axis(offsets, nearest[:, None, None], axis=1)[:, 0] * seg[3]
+def _normal_arms_last(seg: tuple[np.ndarray, ...], d2: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(P, 3, R) outward normals at the nearest points (from :func:`_nearest_arms_last`'s
+    squared distances and offsets)."""
+    v = np.take_along_axis(offsets, d2.argmin(axis=1)[:, None, None], axis=1)[:, 0] * seg[3]
     return v / np.maximum(np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2]), EPS)[:, None]
 
 
@@ -628,7 +642,8 @@ def _solve_rows(rows: ArmRows, vt1_rot: np.ndarray, vt1_pos: np.ndarray, wrist_t
     hinge_axis = (n_cross @ e[..., None])[..., 0]
     target = (np.concatenate([hinge_axis, n, e], axis=-1) * frame_sign).reshape(e.shape + (3,))
     y = w0 / d0[..., None]
-    s = np.sqrt(np.sum(y[..., 1:] * y[..., 1:], axis=-1, keepdims=True))
+    yy = y * y
+    s = np.sqrt(yy[..., 1:2] + yy[..., 2:3])
     ys = y / s
     bent_t = (np.concatenate([y, s, ys * y[..., :1], ys], axis=-1)[..., _BENT_IDX] * _BENT_SIGN).reshape(e.shape + (3,))
     arm = np.swapaxes(target, -1, -2) @ bent_t  # shoulder in the vt1 frame (real side)
