@@ -149,22 +149,6 @@ class BothHands:
         return k.reshape(k.shape[:-3] + (9 * n,)), k2.reshape(k2.shape[:-3] + (9 * n,)), np.tile(_EYE3.ravel(), n)
 
     @cached_property
-    def by_rule(self) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """One skeleton's [axis]x and [axis]x^2 entries of each run of :attr:`runs` (by its
-        first position) spread over the rows of their rules: the rules the run uses (V,) and
-        (V, 9 n) matrices, zero where an entry follows another rule."""
-        _, _, _, rule = self.distinct_angles
-        k, k2, _ = self.flat_terms
-        out = {}
-        for _, first, end in self.runs:
-            at = slice(9 * first, 9 * end)
-            rules, row = np.unique(rule[at], return_inverse=True)
-            spread = np.zeros((2, len(rules), 9 * (end - first)))
-            spread[:, row, np.arange(9 * (end - first))] = k[at], k2[at]
-            out[first] = (rules, spread[0], spread[1])
-        return out
-
-    @cached_property
     def runs(self) -> tuple[tuple[int, int, int], ...]:
         """(skeleton index of the first joint, first, end) of each run of consecutive joint
         indices, first and end as positions in :attr:`joints`."""
@@ -176,7 +160,9 @@ class BothHands:
 # From this many avatars on, solve_both_hands takes the sines once per distinct angle (a
 # quarter of the joints) and writes each run of joints in place, all its matrices' entries
 # as one row per avatar (numpy loops over the 3 x 3 matrices' short axes slowly); below,
-# the fewer numpy calls of the plain way pay more.
+# the fewer numpy calls of the plain way pay more. (As matrix products with the entries
+# spread over their rules it is exact too, but OpenBLAS runs a product that size on
+# several threads, which on a busy machine costs several times what it saves.)
 _MANY_AVATARS = 12
 
 
@@ -196,15 +182,8 @@ def solve_both_hands(hands: BothHands, grip: np.ndarray, local_rot: np.ndarray) 
         # changes only the diagonal, where [k]x is zero, so every sum rounds alike
         out = local_rot[:, joint:joint + end - first].reshape(len(g), -1)
         at = slice(9 * first, 9 * end)
-        if k.ndim == 1:
-            # one skeleton: the products as matrix products with the entries spread over
-            # their rules (exact: every other term is a product with zero)
-            rules, k_by_rule, k2_by_rule = hands.by_rule[first]
-            np.matmul(sin[:, rules], k_by_rule, out=out)
-            out += vers[:, rules] @ k2_by_rule
-        else:
-            np.multiply(sin[:, rule[at]], k[..., at], out=out)
-            term = vers[:, rule[at]]
-            term *= k2[..., at]
-            out += term
+        np.multiply(sin[:, rule[at]], k[..., at], out=out)
+        term = vers[:, rule[at]]
+        term *= k2[..., at]
+        out += term
         out += eye[at]

@@ -138,7 +138,16 @@ def _times(v: np.ndarray, m: np.ndarray) -> np.ndarray:
     does (S = 1 runs a vector-matrix product, which rounds differently)."""
     if v.size <= _SUM3_LARGE or v.ndim < 2 or v.shape[-2] < 2:
         return v @ m
-    return (v.reshape(-1, 3) @ m).reshape(v.shape[:-1] + m.shape[-1:])
+    rows = v.reshape(-1, 3)
+    out = np.empty((len(rows), m.shape[-1]))
+    # in chunks that OpenBLAS runs on one thread (on a busy machine more threads cost more)
+    step = _BLAS_ONE_THREAD // (3 * m.shape[-1])
+    for i in range(0, len(rows), step):
+        np.matmul(rows[i:i + step], m, out=out[i:i + step])
+    return out.reshape(v.shape[:-1] + m.shape[-1:])
+
+
+_BLAS_ONE_THREAD = 65536  # m n k of a matrix product, well below where OpenBLAS takes more threads
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
