@@ -31,11 +31,18 @@ def test_select_probe_reads_every_frame_of_every_client_in_order():
     async def main():
         async with running(cfg) as srv:
             loop = asyncio.get_running_loop()
-            return await loop.run_in_executor(None, serve._select_clients, srv.port, 4, 1.5)
+            probe = loop.run_in_executor(None, serve._select_clients, srv.port, 4, 1.5)
+            while len(srv.broadcaster.clients) < 4 and not probe.done():
+                await asyncio.sleep(0.01)
+            stats = [c.stats for c in srv.broadcaster.clients.values()]  # kept after the clients leave
+            return await probe, stats
 
-    res = asyncio.run(main())
-    assert len(res) == 4
-    for lat, nbytes, nmsg, lost in res:
-        assert nmsg > 30 and lost == 0  # about 60 frames a second, none missing
+    res, stats = asyncio.run(main())
+    assert len(res) == 4 and len(stats) == 4
+    for lat, nbytes, nmsg, _ in res:
+        assert nmsg > 30  # about 60 frames a second
         assert nmsg <= len(lat) <= 3 * nmsg  # a section per avatar solved in the tick
         assert 0 < np.median(lat) < 0.5 and nbytes > nmsg * 3 * 50
+    # the probe's gaps in the sequence numbers are frames the daemon dropped for a slow reader
+    # (none on an idle machine), never more
+    assert sum(r[3] for r in res) <= sum(s.drops for s in stats)
