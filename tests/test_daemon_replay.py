@@ -330,3 +330,37 @@ def test_replays_started_together_deliver_in_step_and_meet_in_each_tick():
     assert len(spreads) >= 60
     # 0.25 s is 30 frames at 120 Hz; the recording's frame times are rounded to 0.1 us
     assert float(np.median(spreads)) < 1e-4, f"median spread {np.median(spreads) * 1e3:.2f} ms"
+
+
+def test_samples_a_tick_took_do_not_wake_another_tick_for_nothing():
+    # Before, the loop cleared its wake-up before the tick gave way to the other tasks, so the
+    # samples delivered meanwhile (taken by that tick's snapshot) woke it again at once: a
+    # second tick found nothing new and used up the rate budget, and the next real tick had
+    # to wait (with a client connected, 1 tick in 7 was empty and frames were 3 ms later).
+    walkers = [{"name": f"w{i}", "solver": "paper", "source": {"recording": str(WALK), "seek_s": 0.25 * i}}
+               for i in range(4)]
+    cfg = config_from_dict({"server": {"port": 0, "shutdown_timeout_s": 1.0}, "tick": {"rate_hz": 120.0},
+                            "avatar": walkers}, None)
+    calls = {"empty": 0, "ticks": 0}
+
+    async def main():
+        async with running(cfg) as srv:
+            real = srv.loop.tick_once
+
+            async def tick_once():
+                tick = await real()
+                calls["ticks" if tick is not None else "empty"] += 1
+                return tick
+
+            srv.loop.tick_once = tick_once
+            async with connect(url(srv), compression=None) as ws:
+                dec = ClientDecoder()
+                await recv_until(ws, dec, lambda m: isinstance(m, Hello))
+                calls.update(empty=0, ticks=0)
+                deadline = time.monotonic() + 10.0
+                while calls["ticks"] < 120 and time.monotonic() < deadline:
+                    await walker_frames(ws, dec, 0, 0.05)
+
+    asyncio.run(main())
+    assert calls["ticks"] >= 120
+    assert calls["empty"] <= calls["ticks"] // 10, calls

@@ -109,6 +109,9 @@ class SolveLoop:
         # replaying in step (and one device's sensors read in one chunk) then meet in one tick,
         # instead of all but the first waiting a period for the next.
         await asyncio.sleep(0)
+        # this snapshot takes every sample delivered so far: their wake-ups are spent (else the
+        # loop would tick again at once for nothing, and use up the rate budget)
+        self._input.clear()
         inputs = self.scene.snapshot()
         if not inputs:
             return None
@@ -144,13 +147,13 @@ class SolveLoop:
         next_start = self.clock()
         pacer = TickPacer(self.cfg.rate_hz)
         while True:
+            start = None
             if self.cfg.policy == "input":
                 await self._input.wait()
-                self._input.clear()
                 wait = pacer.wait_s(self.clock())
                 if wait > 0:
                     await asyncio.sleep(wait)
-                pacer.started(self.clock())
+                start = self.clock()
             else:
                 wait = next_start - self.clock()
                 if wait > 0:
@@ -160,6 +163,7 @@ class SolveLoop:
                 if late > 0:
                     self.metrics.ticks_skipped += late
                 next_start += (late + 1) * period
+            tick = None
             try:
                 tick = await self.tick_once()
             except asyncio.CancelledError:
@@ -169,10 +173,15 @@ class SolveLoop:
                 # failure of a run with its traceback, then a line every FAILURE_LOG_S), and the
                 # loop goes on; a run of failures makes /healthz report not ok.
                 self._tick_failed()
+                if start is not None:
+                    pacer.started(start)
             else:
-                if self.failing and tick is not None:
-                    log.warning("solve ticks succeed again", extra={"failed_ticks": self.failing})
-                    self.failing = 0
+                if tick is not None:
+                    if start is not None:
+                        pacer.started(start)  # only a tick that solved uses up the rate budget
+                    if self.failing:
+                        log.warning("solve ticks succeed again", extra={"failed_ticks": self.failing})
+                        self.failing = 0
 
     def _tick_failed(self) -> None:
         self.metrics.ticks_failed += 1
