@@ -52,6 +52,7 @@ from avatar_server.daemon.config import (  # noqa: E402
 )
 from avatar_server.daemon.server import running  # noqa: E402
 from avatar_server.offline import bundled_recordings_dir  # noqa: E402
+from avatar_server.wire import ClientDecoder, FrameMessage  # noqa: E402
 
 WALK = bundled_recordings_dir() / "cmu_131_01_walk_kneel.avrec"
 
@@ -72,8 +73,6 @@ class _Reader:
     """What one client counts of the frames it reads (receipt times are the caller's)."""
 
     def __init__(self, decode: bool) -> None:
-        from avatar_server.wire import ClientDecoder
-
         self.lat: list[float] = []
         self.nbytes = self.nmsg = self.lost = 0
         self.last_seq = None
@@ -81,8 +80,6 @@ class _Reader:
 
     def message(self, data: bytes, now: float, count: bool = True) -> None:
         """One message received at ``now``; ``count=False`` decodes it without counting it."""
-        from avatar_server.wire import FrameMessage
-
         m = msgpack.unpackb(data)
         if m[0] != 1 or not count:
             if self.dec is not None:

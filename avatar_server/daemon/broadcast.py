@@ -237,6 +237,5 @@ class Broadcaster:
         """An avatar left the scene or got a new stream: clear it from every slot, so
         each client's next frame of it is a keyframe."""
         for c in self.clients.values():
-            if c.slot.pop(avatar_id, None) is not None:
-                c._slot_tick = None  # the slot no longer holds the whole tick
+            c.slot.pop(avatar_id, None)
             c.sent_frame.pop(avatar_id, None)

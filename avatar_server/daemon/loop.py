@@ -163,7 +163,7 @@ class SolveLoop:
                 if late > 0:
                     self.metrics.ticks_skipped += late
                 next_start += (late + 1) * period
-            tick = None
+            tick, failed = None, False
             try:
                 tick = await self.tick_once()
             except asyncio.CancelledError:
@@ -173,15 +173,12 @@ class SolveLoop:
                 # failure of a run with its traceback, then a line every FAILURE_LOG_S), and the
                 # loop goes on; a run of failures makes /healthz report not ok.
                 self._tick_failed()
-                if start is not None:
-                    pacer.started(start)
-            else:
-                if tick is not None:
-                    if start is not None:
-                        pacer.started(start)  # only a tick that solved uses up the rate budget
-                    if self.failing:
-                        log.warning("solve ticks succeed again", extra={"failed_ticks": self.failing})
-                        self.failing = 0
+                failed = True
+            if start is not None and (failed or tick is not None):
+                pacer.started(start)  # a tick that found nothing new uses none of the rate budget
+            if tick is not None and self.failing:
+                log.warning("solve ticks succeed again", extra={"failed_ticks": self.failing})
+                self.failing = 0
 
     def _tick_failed(self) -> None:
         self.metrics.ticks_failed += 1
