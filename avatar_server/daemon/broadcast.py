@@ -8,6 +8,16 @@ slot holds, builds one frame message and awaits the socket; while it waits the s
 keeps filling, so a stalled client holds at most one frame per avatar and gets fewer
 frames, never a growing buffer, and the others are not slowed.
 
+Events (:meth:`Broadcaster.tell`) take the same way as frames, in order: a client's queued
+events go out before its next frame, so a "skeleton changed" always precedes the keyframe
+it announces.
+
+A client that has kept up (its task idle, nothing queued, its socket's user-space write
+buffer empty, no rate limit) skips the task: :meth:`Broadcaster.publish` writes its message synchronously
+through its :class:`DirectSend`, as websockets' own ``broadcast()`` does. Waking 100 send
+tasks a tick cost more than the writes themselves. A client whose socket is backed up
+takes the task path, so it still gets backpressure and newest-only frames.
+
 The codec encodes every avatar frame once, as a keyframe and a delta from the avatar's
 previous frame (:class:`avatar_server.wire.Section`). Each client remembers the last
 frame of each avatar it was sent; ``Section.bytes_for`` then gives it the delta, a
@@ -21,6 +31,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from collections import deque
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 
@@ -29,8 +40,25 @@ from .metrics import ClientStats, Metrics
 
 log = logging.getLogger("avatar_server.daemon.broadcast")
 
+MAX_QUEUED_EVENTS = 256
+"""Events a client may hold unsent; past that it is cut off (:class:`ClientTooSlow`)."""
+
 Assemble = Callable[[int, float, list[bytes]], bytes]
 """(seq, t_send_s, sections) -> one frame message (the wire codec's assemble_frame_message)."""
+
+
+class ClientTooSlow(Exception):
+    """A client left more than MAX_QUEUED_EVENTS events unread: its connection should be closed."""
+
+
+@dataclass(frozen=True)
+class DirectSend:
+    """A synchronous way to a client's socket: ``ready()`` is True when a message written
+    now goes straight out (connection open, nothing queued in user space); ``write(msg)``
+    then queues the whole message on the transport without awaiting."""
+
+    ready: Callable[[], bool]
+    write: Callable[[bytes], None]
 
 
 @dataclass(frozen=True)
@@ -69,9 +97,13 @@ class Client:
     """One connected client: its subscription, rate, slot and send task."""
 
     def __init__(self, client_id: int, send: Callable[[bytes], Awaitable[None]], stats: ClientStats,
-                 *, subscription: frozenset[int] | None = None, rate_hz: float | None = None) -> None:
+                 *, subscription: frozenset[int] | None = None, rate_hz: float | None = None,
+                 direct: DirectSend | None = None) -> None:
         self.id = client_id
         self._send = send
+        self.direct = direct
+        self.sending = False  # the task is awaiting the socket: a direct write would overtake it
+        self.events: deque[bytes] = deque()  # told, not yet sent: they go before the next frame
         self.stats = stats
         self.subscription = subscription  # None: every avatar
         self.rate_hz = rate_hz  # None: every tick
@@ -96,10 +128,11 @@ class Client:
             if not self.wants(a):
                 del self.slot[a]
 
-    def offer(self, tick: Tick) -> None:
-        """Put the tick's sections into the slot (never blocks)."""
+    def offer(self, tick: Tick) -> bool:
+        """Put the tick's sections into the slot (never blocks). True if it took any: the
+        caller then sends the slot now (:meth:`send_now`) or wakes the task."""
         if not tick.frames:
-            return
+            return False
         if not self.slot and self.subscription is None:
             self.slot = dict(tick.by_avatar)  # the usual case: a client of every avatar that kept up
             took = len(self.slot)
@@ -120,7 +153,7 @@ class Client:
         if took:
             self.slot_seq, self.slot_t_send_s = tick.seq, tick.t_send_s
             self._slot_tick = tick if took == len(self.slot) else None
-            self.wake.set()
+        return bool(took)
 
     def take(self) -> tuple[int, float, list[bytes], float] | None:
         """Empty the slot into one message's sections: (seq, t_send_s, sections, newest sample time)."""
@@ -159,11 +192,42 @@ class Client:
             self._slot_tick = None
         return hit
 
+    def can_send_now(self) -> bool:
+        """True if the slot can go out synchronously, in order, with nothing waiting before it."""
+        d = self.direct
+        return d is not None and not self.sending and not self.events and self.rate_hz is None and d.ready()
+
+    def send_now(self, assemble: Assemble, metrics: Metrics, now: float) -> None:
+        """Write the slot's message synchronously (only when :meth:`can_send_now`)."""
+        got = self.take_message(assemble)
+        if got is None:
+            return
+        msg, newest = got
+        self.direct.write(msg)
+        self._sent(msg, newest, metrics, now)
+
+    def _sent(self, msg: bytes, newest: float, metrics: Metrics, now: float) -> None:
+        self.stats.frames_sent += 1
+        self.stats.bytes_sent += len(msg)
+        metrics.frames_sent += 1
+        metrics.bytes_sent += len(msg)
+        metrics.latency_s.observe(max(0.0, now - newest))
+
+    async def _send_awaited(self, msg: bytes) -> None:
+        self.sending = True
+        try:
+            await self._send(msg)
+        finally:
+            self.sending = False
+
     async def run(self, assemble: Assemble, metrics: Metrics, clock: Callable[[], float]) -> None:
-        """The send task: wait for the slot, honour the rate, send, repeat until cancelled."""
+        """The send task: wait for the slot, send queued events, honour the rate, send the
+        frame, repeat until cancelled."""
         while True:
             await self.wake.wait()
             self.wake.clear()
+            while self.events:
+                await self._send_awaited(self.events.popleft())
             if self.rate_hz:
                 now = clock()
                 if now < self._next_send_s:
@@ -178,13 +242,8 @@ class Client:
             if got is None:
                 continue
             msg, newest = got
-            await self._send(msg)
-            now = clock()
-            self.stats.frames_sent += 1
-            self.stats.bytes_sent += len(msg)
-            metrics.frames_sent += 1
-            metrics.bytes_sent += len(msg)
-            metrics.latency_s.observe(max(0.0, now - newest))
+            await self._send_awaited(msg)
+            self._sent(msg, newest, metrics, clock())
 
 
 @dataclass
@@ -196,16 +255,18 @@ class Broadcaster:
     clock: Callable[[], float] = time.monotonic
     clients: dict[int, Client] = field(default_factory=dict)
     _next_id: int = 1
+    _on_error: dict[int, Callable[[Client, BaseException], None] | None] = field(default_factory=dict)
 
     def add(self, send: Callable[[bytes], Awaitable[None]], *, on_error: Callable[[Client, BaseException], None]
-            | None = None) -> Client:
-        """Register a client and start its send task."""
+            | None = None, direct: DirectSend | None = None) -> Client:
+        """Register a client and start its send task (``direct``: see :class:`DirectSend`)."""
         cid = self._next_id
         self._next_id += 1
         stats = ClientStats()
         self.metrics.clients[cid] = stats
-        c = Client(cid, send, stats)
+        c = Client(cid, send, stats, direct=direct)
         self.clients[cid] = c
+        self._on_error[cid] = on_error
         c.task = asyncio.get_running_loop().create_task(self._run(c, on_error), name=f"send-{cid}")
         return c
 
@@ -220,6 +281,7 @@ class Broadcaster:
 
     async def remove(self, c: Client) -> None:
         self.clients.pop(c.id, None)
+        self._on_error.pop(c.id, None)
         self.metrics.clients.pop(c.id, None)
         if c.task is not None and not c.task.done():
             c.task.cancel()
@@ -229,9 +291,49 @@ class Broadcaster:
                 pass
 
     def publish(self, tick: Tick) -> None:
-        """Offer a tick to every client. Synchronous: a slow client cannot stall it."""
+        """Offer a tick to every client: written at once to those that kept up, else left in
+        the slot for the client's task. Synchronous: a slow client cannot stall it."""
+        now = None
         for c in self.clients.values():
-            c.offer(tick)
+            if not c.offer(tick):
+                continue
+            if c.can_send_now():
+                if now is None:
+                    now = self.clock()
+                try:
+                    c.send_now(self.assemble, self.metrics, now)
+                    continue
+                except Exception as e:  # noqa: BLE001 - the task's own send reports the failure
+                    log.debug("direct send failed", extra={"client": c.id, "error": repr(e)})
+                    c.direct = None
+                    c.sent_frame.clear()  # that message may not have gone: start again from keyframes
+            c.wake.set()
+
+    def tell(self, message: bytes) -> None:
+        """Send a message that is not a frame (an event) to every client, ordered with its
+        frames: written now to a client with nothing queued, else queued before its next
+        frame. A client with MAX_QUEUED_EVENTS unsent is reported to its ``on_error`` with
+        :class:`ClientTooSlow` and gets no more."""
+        for c in list(self.clients.values()):
+            d = c.direct
+            if d is not None and not c.events and not c.sending and d.ready():
+                try:
+                    d.write(message)
+                    continue
+                except Exception as e:  # noqa: BLE001 - fall back to the task, which reports failures
+                    log.debug("direct send failed", extra={"client": c.id, "error": repr(e)})
+                    c.direct = None
+                    c.sent_frame.clear()
+            if len(c.events) >= MAX_QUEUED_EVENTS:
+                self.clients.pop(c.id, None)
+                if c.task is not None:
+                    c.task.cancel()
+                on_error = self._on_error.pop(c.id, None)
+                if on_error is not None:
+                    on_error(c, ClientTooSlow(f"client {c.id} left {len(c.events)} events unread"))
+                continue
+            c.events.append(message)
+            c.wake.set()
 
     def forget_avatar(self, avatar_id: int) -> None:
         """An avatar left the scene or got a new stream: clear it from every slot, so

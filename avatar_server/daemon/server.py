@@ -22,6 +22,7 @@ import logging
 import os
 import signal
 import socket
+import struct
 import sys
 import time
 from collections.abc import AsyncIterator, Callable
@@ -30,6 +31,7 @@ from pathlib import Path
 
 from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
+from websockets.protocol import State
 
 from .. import __version__
 from ..errors import AvatarError, ProtocolError
@@ -51,7 +53,7 @@ from ..wire import (
 from ..wire.messages import FATAL_CODES, MAX_CLIENT_MESSAGE
 from . import codec
 from .bodymesh import BodyMeshes
-from .broadcast import Broadcaster, Client
+from .broadcast import Broadcaster, Client, ClientTooSlow, DirectSend
 from .config import AvatarConfig, Config, ConfigError, SourceConfig, load_config
 from .devices import DeviceSource
 from .http import make_process_request
@@ -83,6 +85,7 @@ class AvatarServer:
         self.metrics = Metrics()
         self.scene = Scene()
         self.broadcaster = Broadcaster(assemble_frame_message, self.metrics, clock)
+        self._direct = DirectFrames()
         self.loop = SolveLoop(self.scene, self.broadcaster, self.metrics, config.tick, clock=clock)
         self.recorder: SessionRecorder | None = None
         self.ws: Server | None = None
@@ -90,7 +93,6 @@ class AvatarServer:
         self.device_sources: dict[int, DeviceSource] = {}
         self.replays: dict[int, list[ReplaySource]] = {}  # avatar id -> its replay sources (kept in step)
         self.device_openers: dict = {}  # tests: hid_opener / serial_opener for the device links
-        self._event_tasks: set[asyncio.Task] = set()
         self._loop_task: asyncio.Task | None = None
         self._connections: dict[int, ServerConnection] = {}
         self._http_in_flight: set[ServerConnection] = set()  # HTTP requests being answered
@@ -280,10 +282,7 @@ class AvatarServer:
         """A device source lost or got back a sensor: tell every client (SPEC 7, source_lost / source_back)."""
         if self._stopping or aid not in self.scene.avatars:
             return
-        msg = encode_event(Event(kind, aid, float(self.clock()), sensor=int(role)))
-        task = asyncio.get_running_loop().create_task(self._tell_all(msg))
-        self._event_tasks.add(task)
-        task.add_done_callback(self._event_tasks.discard)
+        self.broadcaster.tell(encode_event(Event(kind, aid, float(self.clock()), sensor=int(role))))
 
     def replay_state(self, aid: int, host_s: float | None = None):
         """The avatar's replay state (its first replay source's; they move in step), or None if live."""
@@ -295,10 +294,8 @@ class AvatarServer:
         if self._stopping or aid not in self.scene.avatars:
             return
         now = self.clock()
-        msg = encode_event(Event(EventKind.REPLAY_STATE, aid, float(now), replay=self.replay_state(aid, now)))
-        task = asyncio.get_running_loop().create_task(self._tell_all(msg))
-        self._event_tasks.add(task)
-        task.add_done_callback(self._event_tasks.discard)
+        self.broadcaster.tell(encode_event(Event(EventKind.REPLAY_STATE, aid, float(now),
+                                                 replay=self.replay_state(aid, now))))
 
     async def _remove_avatar(self, aid: int) -> None:
         self.device_sources.pop(aid, None)
@@ -340,12 +337,16 @@ class AvatarServer:
         for aid in remove:
             gone = self.scene.avatars[aid]
             await self._remove_avatar(aid)
-            await self._tell_all(codec.event_bytes(EventKind.AVATAR_LEFT, gone, self.clock()))
+            self.broadcaster.tell(codec.event_bytes(EventKind.AVATAR_LEFT, gone, self.clock()))
         t_start = self.clock()
+
+        def join(c: AvatarConfig) -> None:
+            # told between ticks, with the avatar added: the event precedes its first frame
+            a = self._add_avatar(c, datas[c.name], len(new.avatars), start_host_s=t_start)
+            self.broadcaster.tell(codec.event_bytes(EventKind.AVATAR_JOINED, a, self.clock()))
+
         for c in add:
-            a = await self.loop.control(lambda c=c: self._add_avatar(c, datas[c.name], len(new.avatars),
-                                                                     start_host_s=t_start))
-            await self._tell_all(codec.event_bytes(EventKind.AVATAR_JOINED, a, self.clock()))
+            await self.loop.control(lambda c=c: join(c))
         if (new.server.host, new.server.port, new.limits) != (self.config.server.host, self.config.server.port,
                                                               self.config.limits):
             log.warning("reload: listen address and limits changes need a restart")
@@ -355,9 +356,6 @@ class AvatarServer:
         self.metrics.avatars = len(self.scene.avatars)
         log.info("reloaded", extra={"added": [c.name for c in add], "removed": len(remove),
                                     "avatars": [a.name for a in self.scene.avatars.values()]})
-
-    async def _tell_all(self, message: bytes) -> None:
-        await self._each_connection(lambda c: c.send(message), 1.0)
 
     # --- clients ------------------------------------------------------------------------------
 
@@ -377,8 +375,8 @@ class AvatarServer:
             replays = {aid: self.replay_state(aid, now) for aid in self.scene.avatars if aid in self.replays}
             await conn.send(codec.hello_bytes(list(self.scene.avatars.values()), now, self.max_client_message,
                                               replays))
-            client = self.broadcaster.add(conn.send, on_error=lambda c, e: log.debug(
-                "send failed", extra={"client": c.id, "error": repr(e)}))
+            client = self.broadcaster.add(conn.send, direct=self._direct.for_connection(conn),
+                                          on_error=lambda c, e: _send_failed(conn, c, e))
             self._connections[client.id] = conn
             log.info("client connected", extra={"client": client.id, "peer": _peer(conn)})
             async for message in conn:
@@ -458,12 +456,14 @@ class AvatarServer:
             def calibrate() -> None:
                 self.scene.calibrate(a.id)
                 self.loop.new_stream(a)
+                # between ticks: both events precede the new stream's keyframe for every client
+                now = self.clock()
+                self.broadcaster.tell(codec.event_bytes(EventKind.CALIBRATION_CHANGED, a, now))
+                self.broadcaster.tell(codec.event_bytes(EventKind.SKELETON_CHANGED, a, now))
 
             await self.loop.control(calibrate)
             log.info("calibrated", extra={"client": client.id, "avatar": a.name,
                                           "height_m": round(a.skeleton.dims.height, 3)})
-            await self._tell_all(codec.event_bytes(EventKind.CALIBRATION_CHANGED, a, self.clock()))
-            await self._tell_all(codec.event_bytes(EventKind.SKELETON_CHANGED, a, self.clock()))
         elif isinstance(msg, Replay):
             a = self._avatar(msg.avatar_id)
             srcs = self.replays.get(a.id)
@@ -488,6 +488,66 @@ def _limit_send_buffer(conn: ServerConnection, size: int) -> None:
     if sock is not None:
         with contextlib.suppress(OSError):
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, size)
+
+
+def _send_failed(conn: ServerConnection, client: Client, e: BaseException) -> None:
+    if isinstance(e, ClientTooSlow):
+        log.warning("client cut off: it reads nothing", extra={"client": client.id, "error": str(e)})
+        if conn.transport is not None:
+            conn.transport.abort()
+    else:  # the socket closed under the send: the connection's handler cleans up
+        log.debug("send failed", extra={"client": client.id, "error": repr(e)})
+
+
+def binary_frame(message: bytes) -> bytes:
+    """One unmasked, final binary websocket frame (RFC 6455 section 5.2), as a server sends it
+    with no extension: 0x82, the payload length (7 bits, or 126 + 16 bits, or 127 + 64 bits),
+    the payload."""
+    n = len(message)
+    if n < 126:
+        head = bytes((0x82, n))
+    elif n < 65536:
+        head = struct.pack("!BBH", 0x82, 126, n)
+    else:
+        head = struct.pack("!BBQ", 0x82, 127, n)
+    return head + message
+
+
+class DirectFrames:
+    """Synchronous writes of frame messages to the clients that keep up (see
+    :class:`~avatar_server.daemon.broadcast.DirectSend`). Each message is framed once and the
+    same bytes go to every client that gets it; the frame goes straight to the transport,
+    as websockets' own ``broadcast()`` does, minus its per-connection framing. Only while
+    the connection is open (no close frame sent) and its transport holds nothing unsent, so
+    frames stay whole and in order, and a backed-up client takes the awaited ``send``."""
+
+    _MEMO = 64
+
+    def __init__(self) -> None:
+        self._framed: dict[int, tuple[bytes, bytes]] = {}
+
+    def framed(self, message: bytes) -> bytes:
+        hit = self._framed.get(id(message))
+        if hit is None or hit[0] is not message:
+            if len(self._framed) >= self._MEMO:
+                self._framed.clear()
+            hit = self._framed[id(message)] = (message, binary_frame(message))
+        return hit[1]
+
+    def for_connection(self, conn: ServerConnection) -> DirectSend | None:
+        """The direct path of one connection; None if it negotiated an extension (the frame
+        would then need the connection's own encoding)."""
+        if conn.protocol.extensions or conn.transport is None:
+            return None
+        transport, framed = conn.transport, self.framed
+
+        def ready() -> bool:
+            return conn.state is State.OPEN and not transport.is_closing() and not transport.get_write_buffer_size()
+
+        def write(message: bytes) -> None:
+            transport.write(framed(message))
+
+        return DirectSend(ready, write)
 
 
 def _peer(conn: ServerConnection) -> str:
