@@ -94,6 +94,7 @@ def arm_state(rec: dict, s: str, p: na.NaturalArmParams) -> dict:
     along = (w0 @ geom.upper) / d0
     radius = np.sqrt(np.maximum(geom.upper @ geom.upper - along**2, 0.0))
     back = np.einsum("bji,bj->bi", vr, rec[f"{s}_hand_rot"][:, :, 0]) * geom.outward * m
+    hand_down = -np.einsum("bji,bj->bi", vr, rec[f"{s}_hand_rot"][:, :, 1]) * m
     true = {pt: to_left(rec[f"{s}_true_{pt}"]) for pt in ("shoulder", "elbow", "wrist")}
     u, v = na.reference_frame(n, p)
     e_true = true["elbow"] - sh
@@ -101,7 +102,7 @@ def arm_state(rec: dict, s: str, p: na.NaturalArmParams) -> dict:
     phi_true = np.arctan2(np.sum(e_true * v, -1), np.sum(e_true * u, -1))
     rest_sh = na.rest_shoulder_in_vt1(geom) * m
     return dict(geom=geom, q=q, sh=sh, wr=wr, n=n, along=along, radius=radius, reached=reached, back=back,
-                true=true, u=u, v=v, phi_true=phi_true, d0=d0, rest_sh=rest_sh)
+                hand_down=hand_down, true=true, u=u, v=v, phi_true=phi_true, d0=d0, rest_sh=rest_sh)
 
 
 def elbow_at(st: dict, e: np.ndarray) -> np.ndarray:
@@ -114,6 +115,9 @@ def elbow_error_cm(st: dict, e: np.ndarray) -> float:
 
 def rule_direction(st: dict, p: na.NaturalArmParams, avoid: bool = True) -> np.ndarray:
     e = na.elbow_direction(st["n"], st["q"], st["back"], p)
+    if p.hand_axis_weight:
+        e = na.toward_hand_axis(st["n"], e, st["wr"], st["sh"], st["hand_down"],
+                                float(np.linalg.norm(st["geom"].lower)), p)
     if avoid and p.avoid_steps:
         wr = np.where(st["reached"][:, None], st["wr"], st["sh"] + st["n"] * st["d0"][:, None])
         e = na.avoid_torso(na.torso_shape(st["geom"], p), st["sh"], wr, st["n"], st["along"], st["radius"], e,
@@ -180,7 +184,7 @@ def study_swivel(data: list[dict], p: na.NaturalArmParams, fit: bool) -> na.Natu
     print("== swivel (elbow error in cm, mean over clips; solved shoulders with the clavicle rule, exact wrists)")
     print(f"  true swivel (floor: bone lengths and shoulder error): {err_true():.3f}")
     const = dataclasses.replace(p, swivel_height_deg=0, swivel_forward_deg=0, swivel_lateral_deg=0, roll_weight=0,
-                                avoid_steps=0, swivel_min_deg=-180, swivel_max_deg=180)
+                                hand_axis_weight=0, avoid_steps=0, swivel_min_deg=-180, swivel_max_deg=180)
     best = min((err(dataclasses.replace(const, swivel_deg=a)), a) for a in range(-60, 121, 5))
     print(f"  best constant swivel in the reference frame: {best[1]} deg -> {best[0]:.3f}")
     # least squares of the wrapped true angle on the features, weighted by radius
@@ -202,6 +206,8 @@ def study_swivel(data: list[dict], p: na.NaturalArmParams, fit: bool) -> na.Natu
     print(f"    -> {err(lin):.3f}")
     for k in (0.0, 0.2, 0.4, 0.6, 0.8):
         print(f"    + roll_weight {k:.1f}: {err(dataclasses.replace(lin, roll_weight=k)):.3f}")
+    for k in (0.0, 0.25, 0.5, 0.75, 1.0):
+        print(f"  chosen, hand_axis_weight {k:.2f}: {err(dataclasses.replace(p, hand_axis_weight=k)):.3f}")
     print(f"  chosen parameters, no torso avoidance: {err(p, avoid=False):.3f}; with: {err(p):.3f}")
     return lin
 

@@ -139,7 +139,8 @@ def test_sweep_over_the_reachable_shell_is_continuous(side):
         steps = rotation_steps_deg(local[:, ARMS[side].joints])
         maxima.append(steps.max(axis=0))
         # bounded: a few times the input's own turn per step (the forearm-roll term can
-        # amplify by up to 1 / (1 - roll_weight) where the hand is turned against the elbow)
+        # amplify by up to 1 / (1 - roll_weight) where the hand is turned against the elbow,
+        # the hand-axis turn by up to 1 + 0.7 hand_axis_weight; on this path 6.9x at most)
         assert steps.max() < 8.0 * input_steps_deg(side, targets, hand)
     # and halving the step halves the largest change: no jump anywhere on the path
     ratio = maxima[1] / np.maximum(maxima[0], 1e-9)
@@ -287,3 +288,27 @@ def test_both_arms_in_one_call_equal_each_arm_alone_also_for_different_skeletons
                                       hands[i:i + 1, k], one, p)
                 assert r[0] == reached[i, k]
                 np.testing.assert_allclose(local[i, geom.joints], one[0, geom.joints], atol=1e-9)
+
+
+@pytest.mark.parametrize("side", "lr")
+def test_the_hand_axis_turns_the_elbow_so_the_wrist_bends_less(side):
+    rng = np.random.default_rng(11)
+    n = 400
+    dirs = normalize(rng.normal(size=(n, 3)) + np.array([0.3, 0.0, 1.0]))  # in front, off the torso
+    targets = shell_targets(side, dirs, rng.uniform(0.4, 0.9, (n, 1)))
+    hand = random_rotations(rng, n)
+    el, wr = ARMS[side].joints[3], ARMS[side].joints[4]
+
+    def wrist_bend_deg(params):
+        _, _, pos, reached = solve(side, targets, hand, params=params)
+        assert reached.all()
+        forearm = normalize(pos[wr] - pos[el])
+        along_hand = -hand[:, :, 1]  # the hand's long axis, its segment's -Y
+        return np.degrees(np.arccos(np.clip(np.sum(forearm * along_hand, -1), -1, 1)))
+
+    without = wrist_bend_deg(NaturalArmParams(hand_axis_weight=0.0))
+    with_term = wrist_bend_deg(NaturalArmParams())
+    # the elbow moves along its circle towards the one that lines the forearm up with the
+    # hand, so no wrist bends more (the torso push aside), and on average clearly less
+    assert np.mean(with_term <= without + 1e-6) > 0.95
+    assert with_term.mean() < without.mean() - 5.0, (with_term.mean(), without.mean())

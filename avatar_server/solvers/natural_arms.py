@@ -39,6 +39,18 @@ the vt1 frame: ``height`` (+up), ``forward`` (+Z) and ``lateral`` (+outwards).
    (|e_roll| <= 1). e = normalize(e_pos + ``roll_weight`` x e_roll) with
    ``roll_weight`` < 1, so the sum never vanishes: continuous (a hand turned
    against the elbow can turn it up to 1 / (1 - roll_weight) times faster).
+   Hand axis: a wrist bends little, so the forearm tends to point along the hand.
+   The elbow that would make it do so lies a forearm's length back from the wrist
+   along the hand's long axis (-Y of the hand segment); e turns about n towards
+   that elbow's direction e_hand by ``hand_axis_weight`` x psi x (1 + cos psi) / 2,
+   psi the signed angle from e to e_hand, times min(1, r / ``hand_axis_fade``), r
+   the distance of that elbow from the shoulder-wrist axis in forearm lengths. The
+   turn fades to nothing as e_hand comes opposite e (psi -> +-pi) and as e_hand
+   becomes undefined (r -> 0), so e stays continuous; it turns at most about
+   1 + 0.7 x ``hand_axis_weight`` times as fast as its inputs. With it the roll
+   weight came down from 0.85 to 0.6 (the two both read the hand's turn; less
+   amplification, same elbows). Dev clips, exact wrists, solved shoulders
+   (benchmarks/elbow_study.py): elbows 4.45 cm before, 3.98 with both.
 4. **Torso**: an elliptic capsule around the vt4 ... vl5 chain moved
    ``torso_forward`` x shoulder half-width forward, semi-axes ``torso_half_width``
    x shoulder half-width (sideways, up/down) and ``torso_half_depth`` x it (front to
@@ -87,7 +99,9 @@ class NaturalArmParams:
     swivel_lateral_deg: float = 12.5
     swivel_min_deg: float = -60.0
     swivel_max_deg: float = 120.0
-    roll_weight: float = 0.85
+    roll_weight: float = 0.6
+    hand_axis_weight: float = 0.4
+    hand_axis_fade: float = 0.3  # forearm lengths
     # torso
     torso_half_width: float = 0.75
     torso_half_depth: float = 0.5
@@ -310,6 +324,21 @@ def _elbow(n: np.ndarray, n_cross: np.ndarray, u: np.ndarray, cos_phi: np.ndarra
     n_cross = [n]x (:func:`_skew`), cos_phi and sin_phi (..., 1), roll = roll_weight x back of hand."""
     e = cos_phi * u + (n_cross @ (sin_phi * u - roll)[..., None])[..., 0]
     return _unit(e - _dot(e, n) * n)
+
+
+def toward_hand_axis(n: np.ndarray, e: np.ndarray, wrist: np.ndarray, shoulder: np.ndarray, hand_down: np.ndarray,
+                     forearm_m, p: NaturalArmParams) -> np.ndarray:
+    """Turn the unit elbow direction e (..., 3) about the unit shoulder-wrist axis n towards
+    the elbow that puts the forearm along the hand's long axis ``hand_down`` (unit, the
+    hand segment's -Y), faded so it stays continuous (module docstring, step 3). wrist and
+    shoulder (..., 3) m, forearm_m the forearm's length (m, broadcasts); left space."""
+    toward = wrist - shoulder - np.asarray(forearm_m)[..., None] * hand_down  # that elbow, from the shoulder
+    toward = toward - _dot(toward, n) * n
+    side = cross(n, e)
+    psi = np.arctan2(_dot(toward, side), _dot(toward, e))[..., 0]
+    r = np.sqrt(_sum3(toward * toward)) / forearm_m
+    turn = p.hand_axis_weight * psi * (0.5 + 0.5 * np.cos(psi)) * np.minimum(1.0, r / p.hand_axis_fade)
+    return np.cos(turn)[..., None] * e + np.sin(turn)[..., None] * side
 
 
 def elbow_direction(n: np.ndarray, q: np.ndarray, back_of_hand: np.ndarray, p: NaturalArmParams) -> np.ndarray:
@@ -641,6 +670,9 @@ def _solve_rows(rows: ArmRows, vt1_rot: np.ndarray, vt1_pos: np.ndarray, wrist_t
     n_cross = _skew(n)
     roll = (hand_rot[..., :, 0] @ vt1_rot) * (om * p.roll_weight)  # roll weight x back of hand
     e = _elbow(n, n_cross, _swivel_u(n, k.swivel_frame), cos[..., 2:], sin[..., 2:], roll)
+    if p.hand_axis_weight:
+        hand_down = (hand_rot[..., :, 1] @ vt1_rot) * -m
+        e = toward_hand_axis(n, e, wr, sh, hand_down, np.sqrt(ll), p)
     if p.avoid_steps:
         wrist = np.where(reached[..., None], wr, sh + n * d0[..., None])
         e = avoid_torso(rows.torso, sh, wrist, n, along, radius, e, p.avoid_steps)
