@@ -179,15 +179,20 @@ def test_elbow_and_forearm_never_inside_the_torso(side):
     hand_depth, _ = torso_depth(torso, g * np.array([out, 1.0, 1.0]))
     targets = targets[hand_depth < -0.15]  # the hand itself clear of the torso (by 2 cm or more)
     _, _, pos, reached = solve(side, targets)
+    _, _, _, arm_reaches = solve(side, targets, params=NaturalArmParams(reach_clavicle_deg=0.0))
+    assert reached[arm_reaches].all() and reached.sum() > arm_reaches.sum() + 50  # the clavicle adds reach
     el, wr = geom.joints[3], geom.joints[4]
     m = np.array([out, 1.0, 1.0])
     depth, _ = torso_depth(torso, (pos[el] - vt1) * m)
     assert np.mean(depth[reached] > 0.0) < 0.002  # one grid target of ~1400 grazes (below)
-    assert depth[reached].max() <= 0.1
     # elbow and forearm's middle: at most grazing (a tenth of the semi-axes, about 1.5 cm)
-    # where the hand itself is just in front of the lower belly
-    depth, _ = torso_depth(torso, (0.5 * (pos[el] + pos[wr]) - vt1) * m)
-    assert depth[reached].max() <= 0.1
+    # where the hand itself is just in front of the lower belly; a fifth (about 2.5 cm) for
+    # a hand reached only with the clavicle's help, low across the belly (the arm almost
+    # straight, its line from the shoulder grazing the capsule's front)
+    mid, _ = torso_depth(torso, (0.5 * (pos[el] + pos[wr]) - vt1) * m)
+    for d in (depth, mid):
+        assert d[arm_reaches].max() <= 0.1
+        assert d[reached].max() <= 0.2
 
 
 def test_elbows_hang_down_and_out_and_rise_with_the_hand():
@@ -312,3 +317,43 @@ def test_the_hand_axis_turns_the_elbow_so_the_wrist_bends_less(side):
     # hand, so no wrist bends more (the torso push aside), and on average clearly less
     assert np.mean(with_term <= without + 1e-6) > 0.95
     assert with_term.mean() < without.mean() - 5.0, (with_term.mean(), without.mean())
+
+
+@pytest.mark.parametrize("side", "lr")
+def test_the_clavicle_brings_a_hand_just_out_of_reach_into_reach_smoothly(side):
+    geom = ARMS[side]
+    sc, _, sh, _, wr = geom.joints
+    rng = np.random.default_rng(5)
+    n = 300
+    dirs = normalize(rng.normal(size=(n, 3)) * np.array([1.0, 1.0, 0.5]) + np.array([0.6, -0.3, 0.4]))
+    targets = shell_targets(side, dirs, 1.0) + dirs * np.array([geom.outward, 1, 1]) * rng.uniform(0.005, 0.03, (n, 1))
+    off = NaturalArmParams(reach_clavicle_deg=0.0)
+    _, _, pos_before, reached_before = solve(side, targets, params=off)
+    local, _, pos, reached = solve(side, targets)
+    short = ~reached_before
+    assert short.mean() > 0.5  # most of these were beyond the arm alone
+    err_before = np.linalg.norm(pos_before[wr] - targets, axis=-1)
+    err = np.linalg.norm(pos[wr] - targets, axis=-1)
+    assert err[reached].max() < 1e-3
+    # the shoulder comes towards each of them (within the turn's bound and its fade where
+    # the arm points along the clavicle): a third reached, the misses more than halved
+    assert reached[short].mean() > 0.3
+    assert np.all(err[short] <= err_before[short] + 1e-9)
+    assert err[short].mean() < 0.5 * err_before[short].mean()
+    # the extra clavicle turn stays within its bound
+    local_off, _, _, _ = solve(side, targets, params=off)
+    extra = rotation_steps_deg(np.stack([local_off[:, sc], local[:, sc]], axis=0))[0]
+    assert extra.max() <= 20.0 + 1e-6 and extra[short].mean() > 1.0
+    # continuous through the edge of reach: a target drawn slowly out past full reach and back.
+    # A straightening elbow turns as the square root of the distance to full reach (so does
+    # the plain two-bone IK's): 4x finer steps, the largest step about halves (a jump would
+    # stay put)
+    maxima = []
+    for k in (1000, 4000):
+        t = np.linspace(0.0, 1.0, k)
+        frac = 0.9 + 0.25 * np.sin(np.pi * t) ** 2
+        path = shell_targets(side, np.broadcast_to(normalize(np.array([0.5, -0.6, 0.6])), (k, 3)), frac[:, None])
+        loc, _, _, _ = solve(side, path)
+        maxima.append(rotation_steps_deg(loc[:, geom.joints]).max(axis=0))
+    ratio = maxima[1] / np.maximum(maxima[0], 1e-9)
+    assert np.all(ratio[maxima[0] > 1e-6] < 0.65), (maxima, ratio)

@@ -13,6 +13,14 @@ the vt1 frame: ``height`` (+up), ``forward`` (+Z) and ``lateral`` (+outwards).
    ``protraction_max_deg`` x smoothstep of the hand's forward reach plus
    ``across_weight`` x how far it reaches across the body, between
    ``protraction_from`` and ``protraction_to``. Both smooth and bounded.
+   Reach: when the straight arm would fall short of the wrist target, the clavicle
+   turns further, about clavicle x (shoulder to target), by the angle that puts the
+   target at the arm's full reach (exact: a circle against a sphere), through a
+   smooth max(., 0) that starts about ``REACH_SOFT_M`` before the arm locks straight,
+   at most ``reach_clavicle_deg``, faded where the clavicle points along the arm
+   (:func:`_reach_with_clavicle`). People reach with the shoulder girdle; in the dev
+   clips the synthesized wrist targets were out of the arm's reach in a quarter to
+   four fifths of the frames, about 1 cm short.
 2. **Elbow flexion** from the law of cosines (``chains.hinge_angle_for_reach``);
    out of reach the arm is as straight as the bones allow and points at the target.
 3. **Swivel**: the elbow's direction e (perpendicular to the shoulder-wrist axis n)
@@ -75,6 +83,7 @@ from .arms import ArmGeometry
 
 MIRROR = np.array([-1.0, 1.0, 1.0])
 AVOID_GAIN = 2.0  # elbow-direction push per unit of penetration (one step)
+REACH_SOFT_M = 0.01  # m: the clavicle starts topping up the arm's reach about this far short of it
 AVOID_RADIUS_M = 0.03  # elbow-circle radius at which the push is half strength
 
 
@@ -102,6 +111,7 @@ class NaturalArmParams:
     roll_weight: float = 0.6
     hand_axis_weight: float = 0.4
     hand_axis_fade: float = 0.3  # forearm lengths
+    reach_clavicle_deg: float = 20.0
     # torso
     torso_half_width: float = 0.75
     torso_half_depth: float = 0.5
@@ -324,6 +334,43 @@ def _elbow(n: np.ndarray, n_cross: np.ndarray, u: np.ndarray, cos_phi: np.ndarra
     n_cross = [n]x (:func:`_skew`), cos_phi and sin_phi (..., 1), roll = roll_weight x back of hand."""
     e = cos_phi * u + (n_cross @ (sin_phi * u - roll)[..., None])[..., 0]
     return _unit(e - _dot(e, n) * n)
+
+
+def _soft_max0(x: np.ndarray, soft: float) -> np.ndarray:
+    """A smooth max(x, 0): 0.5 (x + sqrt(x^2 + soft^2)), never below x."""
+    return 0.5 * (x + np.sqrt(x * x + soft * soft))
+
+
+def _reach_with_clavicle(clav: np.ndarray, sc: np.ndarray, sh: np.ndarray, wrist: np.ndarray, reach_m: np.ndarray,
+                         m: np.ndarray, max_rad: float) -> np.ndarray:
+    """The sternoclavicular rotations (..., 3, 3) turned further so the shoulder comes
+    towards a wrist target beyond the straight arm's reach ``reach_m`` (m). sc and sh: the
+    clavicle's ends, wrist the target, left space; m the mirror into it. The turn is about
+    clavicle x (shoulder to target), the axis that brings the shoulder most directly
+    towards the target, by the angle theta* that puts the target at exactly the arm's reach
+    (a circle against a sphere: A cos + B sin = C), taken through a smooth max(theta*, 0)
+    and a smooth min(., ``max_rad``) so it starts before the arm locks straight and never
+    kinks; it fades out where the clavicle points along the arm (the axis is undefined).
+    Continuous in the inputs; a target in reach by more than a few cm is left alone."""
+    v = sh - sc
+    p = wrist - sc
+    axis = cross(v, wrist - sh)
+    length = np.sqrt(_sum3(v * v))
+    norm = np.sqrt(_sum3(axis * axis))
+    sin_g = norm / np.maximum(length * np.sqrt(_sum3((wrist - sh) ** 2)), 1e-12)
+    a = axis / np.maximum(norm, 1e-12)[..., None]
+    a_cos = 2.0 * _sum3(p * v)
+    b_sin = 2.0 * _sum3(p * cross(a, v))
+    c = _sum3(p * p) + length * length - reach_m * reach_m
+    amp = np.sqrt(a_cos * a_cos + b_sin * b_sin)
+    need = np.arctan2(b_sin, a_cos) - np.arccos(np.clip(c / np.maximum(amp, 1e-12), -1.0, 1.0))
+    soft = REACH_SOFT_M / np.maximum(length, 1e-3)  # the soft corner, as an angle
+    turn = _soft_max0(need, soft)
+    turn = (max_rad - _soft_max0(max_rad - turn, soft)) * smoothstep(sin_g, 0.05, 0.2)
+    k = _skew(a)
+    st, ct = np.sin(turn)[..., None, None], np.cos(turn)[..., None, None]
+    rot = np.eye(3) + st * k + (1.0 - ct) * (k @ k)  # left space
+    return (rot * (m[..., :, None] * m[..., None, :])) @ clav  # M R M: the same turn on the real side
 
 
 def toward_hand_axis(n: np.ndarray, e: np.ndarray, wrist: np.ndarray, shoulder: np.ndarray, hand_down: np.ndarray,
@@ -654,8 +701,15 @@ def _solve_rows(rows: ArmRows, vt1_rot: np.ndarray, vt1_pos: np.ndarray, wrist_t
     w = wr - sh
     dist = np.sqrt(_sum3(w * w))
     n = np.where(dist[..., None] > 1e-9, w / np.maximum(dist, 1e-12)[..., None], np.array([0.0, -1.0, 0.0]))
-    # elbow flexion: chains.hinge_angle_for_reach with the rows' constants
     uu, ll, exfx, r, phi0 = rows.hinge
+    if p.reach_clavicle_deg:
+        clav = _reach_with_clavicle(clav, bones[..., 0, :] * m, sh, wr, np.sqrt(uu + ll + 2.0 * (exfx + r)), m,
+                                    np.radians(p.reach_clavicle_deg))
+        sh = (bones[..., 0, :] + (clav @ acro_sh[..., None])[..., 0]) * m
+        w = wr - sh
+        dist = np.sqrt(_sum3(w * w))
+        n = np.where(dist[..., None] > 1e-9, w / np.maximum(dist, 1e-12)[..., None], np.array([0.0, -1.0, 0.0]))
+    # elbow flexion: chains.hinge_angle_for_reach with the rows' constants
     c = (0.5 * (dist**2 - uu - ll) - exfx) / r
     reached = np.abs(c) <= 1.0
     flex = phi0 + np.arccos(_clip(c, -1.0, 1.0))
