@@ -398,13 +398,24 @@ recording = "{sit}"
                 walker_task = srv._sources[old["walker"]]
                 path.write_text(text.format(walk=WALK, sit=SIT, second="sitter2"))
                 await srv.reload()
-                left = await recv_until(ws, dec, lambda m: isinstance(m, Event))
-                joined = await recv_until(ws, dec, lambda m: isinstance(m, Event))
+                # everything up to the new avatar's first frame, in the order it came
+                seen = []
+                while not (seen and isinstance(seen[-1], FrameMessage)
+                           and any(a.avatar_id not in old.values() for a in seen[-1].avatars)):
+                    seen.append(dec.decode(await asyncio.wait_for(ws.recv(), 10)))
+                events = [(i, m) for i, m in enumerate(seen) if isinstance(m, Event)
+                          and m.kind in (EventKind.AVATAR_LEFT, EventKind.AVATAR_JOINED)]
+                (i_left, left), (i_joined, joined) = events
                 assert (left.kind, left.avatar_id) == (EventKind.AVATAR_LEFT, old["sitter"])
                 assert joined.kind == EventKind.AVATAR_JOINED and joined.info.name == "sitter2"
-                f = await recv_until(ws, dec, lambda m: isinstance(m, FrameMessage)
-                                     and any(a.avatar_id == joined.avatar_id for a in m.avatars), timeout=10)
-                assert not f.resync and old["sitter"] not in {a.avatar_id for a in f.avatars}
+                frames = [(i, m) for i, m in enumerate(seen) if isinstance(m, FrameMessage)]
+                # no frame of the removed avatar after it left; none of the new one before it joined,
+                # and the new one's first section is a keyframe
+                assert all(old["sitter"] not in {a.avatar_id for a in m.avatars} for i, m in frames if i > i_left)
+                assert i_joined < len(seen) - 1
+                f = seen[-1]
+                new = next(a for a in f.avatars if a.avatar_id == joined.avatar_id)
+                assert not f.resync and new.is_keyframe
                 assert srv._sources[old["walker"]] is walker_task  # untouched avatars keep running
                 # a broken file is logged and the running scene kept
                 path.write_text("[[avatar]]\nname = 3\n")
