@@ -341,33 +341,33 @@ def _soft_max0(x: np.ndarray, soft: float) -> np.ndarray:
     return 0.5 * (x + np.sqrt(x * x + soft * soft))
 
 
-def _reach_with_clavicle(clav: np.ndarray, sc: np.ndarray, sh: np.ndarray, wrist: np.ndarray, reach_m: np.ndarray,
-                         m: np.ndarray, max_rad: float) -> np.ndarray:
+def _reach_with_clavicle(clav: np.ndarray, sc: np.ndarray, sh: np.ndarray, wrist: np.ndarray, n: np.ndarray,
+                         reach_m: np.ndarray, m: np.ndarray, max_rad: float) -> np.ndarray:
     """The sternoclavicular rotations (..., 3, 3) turned further so the shoulder comes
     towards a wrist target beyond the straight arm's reach ``reach_m`` (m). sc and sh: the
-    clavicle's ends, wrist the target, left space; m the mirror into it. The turn is about
-    clavicle x (shoulder to target), the axis that brings the shoulder most directly
-    towards the target, by the angle theta* that puts the target at exactly the arm's reach
-    (a circle against a sphere: A cos + B sin = C), taken through a smooth max(theta*, 0)
-    and a smooth min(., ``max_rad``) so it starts before the arm locks straight and never
-    kinks; it fades out where the clavicle points along the arm (the axis is undefined).
-    Continuous in the inputs; a target in reach by more than a few cm is left alone."""
+    clavicle's ends, wrist the target, n the unit shoulder-to-target axis, left space; m
+    the mirror into it. The turn is about a = clavicle x n, the axis that brings the
+    shoulder most directly towards the target, by the angle theta* that puts the target at
+    exactly the arm's reach (a circle against a sphere: A cos + B sin = C), taken through a
+    smooth max(theta*, 0) and a smooth min(., ``max_rad``) so it starts before the arm locks
+    straight and never kinks; it fades out where the clavicle points along the arm (a is
+    undefined). Continuous in the inputs; a target in reach by more than a few cm is left
+    alone."""
     v = sh - sc
     p = wrist - sc
-    axis = cross(v, wrist - sh)
-    length = np.sqrt(_sum3(v * v))
-    norm = np.sqrt(_sum3(axis * axis))
-    sin_g = norm / np.maximum(length * np.sqrt(_sum3((wrist - sh) ** 2)), 1e-12)
-    a = axis / np.maximum(norm, 1e-12)[..., None]
-    a_cos = 2.0 * _sum3(p * v)
-    b_sin = 2.0 * _sum3(p * cross(a, v))
-    c = _sum3(p * p) + length * length - reach_m * reach_m
-    amp = np.sqrt(a_cos * a_cos + b_sin * b_sin)
-    need = np.arctan2(b_sin, a_cos) - np.arccos(np.clip(c / np.maximum(amp, 1e-12), -1.0, 1.0))
+    d = _sum3(np.stack((v, v, p, p, p), -2) * np.stack((v, n, v, n, p), -2))
+    vv, vn, pv, pn, pp = d[..., 0], d[..., 1], d[..., 2], d[..., 3], d[..., 4]
+    length = np.sqrt(vv)
+    lever = np.sqrt(np.maximum(vv - vn * vn, 0.0))  # |v x n| = |v| sin(angle to n)
+    a_cos = 2.0 * pv  # the shoulder at angle t: |p - v cos t - (a x v) sin t|^2 = reach^2
+    b_sin = 2.0 * (vv * pn - vn * pv) / np.maximum(lever, 1e-12)  # 2 p.(a x v), (v x n) x v = n vv - v vn
+    c = pp + vv - reach_m * reach_m
+    need = np.arctan2(b_sin, a_cos) - np.arccos(_clip(c / np.maximum(np.hypot(a_cos, b_sin), 1e-12), -1.0, 1.0))
     soft = REACH_SOFT_M / np.maximum(length, 1e-3)  # the soft corner, as an angle
-    turn = _soft_max0(need, soft)
-    turn = (max_rad - _soft_max0(max_rad - turn, soft)) * smoothstep(sin_g, 0.05, 0.2)
-    k = _skew(a)
+    turn = max_rad - _soft_max0(max_rad - _soft_max0(need, soft), soft)
+    fade = _clip((lever / np.maximum(length, 1e-12) - 0.05) / 0.15, 0.0, 1.0)  # smoothstep(sin, 0.05, 0.2)
+    turn = turn * (fade * fade * (3.0 - 2.0 * fade))
+    k = _skew(cross(v, n) / np.maximum(lever, 1e-12)[..., None])
     st, ct = np.sin(turn)[..., None, None], np.cos(turn)[..., None, None]
     rot = np.eye(3) + st * k + (1.0 - ct) * (k @ k)  # left space
     return (rot * (m[..., :, None] * m[..., None, :])) @ clav  # M R M: the same turn on the real side
@@ -380,10 +380,11 @@ def toward_hand_axis(n: np.ndarray, e: np.ndarray, wrist: np.ndarray, shoulder: 
     hand segment's -Y), faded so it stays continuous (module docstring, step 3). wrist and
     shoulder (..., 3) m, forearm_m the forearm's length (m, broadcasts); left space."""
     toward = wrist - shoulder - np.asarray(forearm_m)[..., None] * hand_down  # that elbow, from the shoulder
-    toward = toward - _dot(toward, n) * n
     side = cross(n, e)
-    psi = np.arctan2(_dot(toward, side), _dot(toward, e))[..., 0]
-    r = np.sqrt(_sum3(toward * toward)) / forearm_m
+    d = _sum3(np.stack((e, side, n, toward), -2) * toward[..., None, :])
+    te, ts, tn, tt = d[..., 0], d[..., 1], d[..., 2], d[..., 3]
+    psi = np.arctan2(ts, te)  # e and side are perpendicular to n: the angle about n
+    r = np.sqrt(np.maximum(tt - tn * tn, 0.0)) / forearm_m  # its distance from the axis
     turn = p.hand_axis_weight * psi * (0.5 + 0.5 * np.cos(psi)) * np.minimum(1.0, r / p.hand_axis_fade)
     return np.cos(turn)[..., None] * e + np.sin(turn)[..., None] * side
 
@@ -703,7 +704,7 @@ def _solve_rows(rows: ArmRows, vt1_rot: np.ndarray, vt1_pos: np.ndarray, wrist_t
     n = np.where(dist[..., None] > 1e-9, w / np.maximum(dist, 1e-12)[..., None], np.array([0.0, -1.0, 0.0]))
     uu, ll, exfx, r, phi0 = rows.hinge
     if p.reach_clavicle_deg:
-        clav = _reach_with_clavicle(clav, bones[..., 0, :] * m, sh, wr, np.sqrt(uu + ll + 2.0 * (exfx + r)), m,
+        clav = _reach_with_clavicle(clav, bones[..., 0, :] * m, sh, wr, n, np.sqrt(uu + ll + 2.0 * (exfx + r)), m,
                                     np.radians(p.reach_clavicle_deg))
         sh = (bones[..., 0, :] + (clav @ acro_sh[..., None])[..., 0]) * m
         w = wr - sh
