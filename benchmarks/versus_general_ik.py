@@ -160,6 +160,18 @@ def main(argv: list[str] | None = None) -> int:
                 verdicts.append((clip, name, b_med / med, worse, rep.mpjpe_cm - base[4].mpjpe_cm, b_med / batch))
         print()
 
+    print(f"mean over the {len(clips)} clips (cm)")
+    means = {}
+    for name in (*ANALYTIC, BASELINE):
+        reps = [r[4] for r in rows if r[1] == name]
+        means[name] = {g: float(np.mean([rep.groups_cm[g] for rep in reps])) for g in groups}
+        means[name]["MPJPE"] = float(np.mean([rep.mpjpe_cm for rep in reps]))
+        print(f"{'':<30}{name:<11}{'':>56}{means[name]['MPJPE']:7.2f}"
+              + "".join(f"{means[name][g]:10.2f}" for g in groups))
+    for name in ANALYTIC:
+        worse = [g for g in groups if means[name][g] > means[BASELINE][g] + 1e-9]
+        print(f"  {name:<9} worse than {BASELINE} on the mean of: {', '.join(worse) if worse else 'no joint group'}")
+    print()
     print(f"check: >= {SPEED_BAR:.0f}x faster (median) and no joint group less accurate than {BASELINE}")
     ok_all = True
     for clip, name, ratio, worse, d_mpjpe, r_batch in verdicts:
