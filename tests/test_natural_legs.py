@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from avatar_server.skeleton import BodyDimensions, build_skeleton
 from avatar_server.solvers.legs import LegGeometry
-from avatar_server.solvers.natural_legs import NaturalLegs
+from avatar_server.solvers.natural_legs import NaturalLegParams, NaturalLegs
 from avatar_server.solvers.pose import KneelStyle, Posture
 from avatar_server.transforms import axis_rotation
 from tests.solver_helpers import rotation_steps_deg
@@ -102,6 +104,38 @@ def test_walking_forward_alternates_steps_planted_feet_fixed_and_keep_up(geom):
     hip_ankle = np.linalg.norm((sol.hip - ankle)[..., [0, 2]], axis=-1)
     assert hip_ankle[120:].mean() < 0.3
     assert hip_ankle.max() < 0.8
+
+
+def _walk_landings(geom, **params):
+    """Landings after the first 2 s of a 1.2 m/s walk: (how long before the next bob minimum
+    (s), the ball's sideways distance from the pelvis (m)) of each."""
+    n = 480
+    pos = _walk(geom, n)
+    t = np.arange(n) * DT
+    legs = NaturalLegs(geom, dataclasses.replace(NaturalLegParams(), **params))
+    sol, _, _ = legs.solve_sequence(axis_rotation("y", np.zeros(n)), pos, FLOOR, t, np.full(n, -1))
+    moving = ~_planted(sol)
+    lands = [(i + 1, k) for k in range(2) for i in range(1, n - 1)
+             if moving[i - 1, k] and not moving[i, k] and t[i + 1] > 2.0]
+    assert len(lands) >= 8
+    before = np.array([(0.25 - t[i]) % 0.5 for i, _ in lands])  # the bob's minima: t = 0.25 + 0.5 j
+    before = np.where(before < 0.25, before, before - 0.5)
+    side = np.array([abs(sol.ball[i, k, 0] - pos[i, 0]) for i, k in lands])
+    return before, side
+
+
+def test_walking_feet_land_before_the_hips_are_lowest(geom):
+    early = NaturalLegParams().walk_land_early_s
+    before, _ = _walk_landings(geom)
+    late, _ = _walk_landings(geom, walk_land_early_s=0.0)
+    assert before.mean() > 0.0  # heel strike, then the hips reach their low in double support
+    assert before.mean() - late.mean() > 0.6 * early
+
+
+def test_walking_landings_do_not_extrapolate_the_sway(geom):
+    _, side = _walk_landings(geom)
+    _, side_whole = _walk_landings(geom, land_sway_weight=1.0)
+    assert side_whole.mean() - side.mean() > 0.005  # the whole sway throws the feet outwards
 
 
 def _knee_bend_deg(geom, sol):

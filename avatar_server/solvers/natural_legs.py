@@ -31,7 +31,9 @@ The rules (parameters: :class:`NaturalLegParams`; what each bought: docs/solvers
   One foot at a time: the one furthest off. The swing lasts
   ``swing_s`` minus ``swing_s_per_m_s`` per m/s of pelvis speed (at least
   ``swing_min_s``), follows a smooth arc ``lift_m`` + ``lift_per_m_s`` x speed high, and
-  lands on the neutral place predicted for the landing time (re-predicted every tick).
+  lands on the neutral place predicted for the landing time (re-predicted every tick),
+  predicted with the smoothed velocity less ``1 - land_sway_weight`` of the sideways sway
+  (the sway reverses every step: extrapolated whole it throws the landing outwards).
 - **Gait phase** (above ``gait_speed_m_s``): the hips' vertical bob is tracked; a minimum
   counts once the hips rise ``bob_hyst_m`` above it after a descent from a maximum. The
   step period is a running estimate (gain ``period_gain``, start ``period_s``) of the
@@ -39,7 +41,8 @@ The rules (parameters: :class:`NaturalLegParams`; what each bought: docs/solvers
   foot the pelvis sways towards (sway beyond ``gait_sway_m_s``, else the feet alternate)
   is the landing foot (walking) or the stance foot (running, above ``run_speed_m_s``).
   Walking: the landing foot, if still swinging, lands within ``swing_catch_s``; the
-  other swings to land at the next predicted minimum, ``gait_land_frac`` periods of
+  other swings to land ``walk_land_early_s`` before the next predicted minimum (the heel
+  strikes before the hips are lowest, in double support), ``gait_land_frac`` periods of
   velocity ahead of neutral. Running: the stance foot lifts to land ``run_land_early_s``
   before the minimum after next, the other lands that long before the next one, both
   ``run_land_frac`` periods ahead. The steps of the next predicted minimum are taken
@@ -107,6 +110,7 @@ class NaturalLegParams:
     velocity_tau_s: float = 0.10  # time constant of the smoothed pelvis velocity (s)
     land_lookahead_s: float = 0.15  # a step lands where the pelvis velocity carries neutral this long ahead (s)
     land_ahead_max_m: float = 0.35  # at most this far ahead (m)
+    land_sway_weight: float = 0.5  # weight of the sideways sway (fast - slow velocity) in the landing velocity
     # gait phase from the pelvis's sideways sway
     gait_speed_m_s: float = 0.6  # above this pelvis speed the feet step with the gait (bob and sway)
     sway_fast_tau_s: float = 0.05  # time constant of the fast pelvis velocity (s)
@@ -133,6 +137,7 @@ class NaturalLegParams:
     run_speed_m_s: float = 1.6  # above this speed the minimum is mid-stance (running): that foot lifts next
     run_land_frac: float = 0.0  # running: the step lands this many periods of velocity ahead of neutral
     run_land_early_s: float = 0.14  # running: the swinging foot lands this long before the next minimum (s)
+    walk_land_early_s: float = 0.05  # walking: the swinging foot lands this long before the next minimum (s)
     gait_hold_periods: float = 1.5  # without a bob minimum for this many periods, stepping falls back to triggers
     swing_catch_s: float = 0.08  # a gait foot still swinging when it should have landed lands within this (s)
     beat_lead_s: float = 0.0  # the steps of a predicted minimum are taken this long after it (s)
@@ -248,6 +253,7 @@ class _Rules:
                                                     max(p.sway_slow_tau_s, 1e-6))
         self.blend = max(p.blend_s, 1e-6)
         self.gait_div = max(p.gait_speed_m_s, 1e-6)
+        self.sway_off = 1.0 - p.land_sway_weight
         self.bend_d = self.bend1 - self.bend0
         self.kout_d = [self.kout_gait[k] - self.kout[k] for k in range(2)]
         self.exit_h = self.kneel_h + p.rise_exit_m
@@ -311,7 +317,9 @@ class _Rules:
         if f.fixed is not None:
             tx, tz, tyaw = f.fixed
         else:
-            tx, tz, tyaw = self._neutral(k, hips[k], yaw, st.vx, st.vz, max(f.dur - (t - f.t0), 0.0) + f.ahead)
+            w = self.sway_off * self._sway(st, yaw)  # the sway reverses before the landing: not extrapolated
+            tx, tz, tyaw = self._neutral(k, hips[k], yaw, st.vx - w * math.cos(yaw), st.vz + w * math.sin(yaw),
+                                         max(f.dur - (t - f.t0), 0.0) + f.ahead)
         if s >= 1.0:
             return tx, tz, tyaw, 0.0, s
         e = _smooth(s)
@@ -584,7 +592,7 @@ class _Rules:
         else:
             if feet[x].swing:
                 self._gait_swing(x, feet[x], st, t, hips, yaw, speed, t)
-            self._gait_swing(y, feet[y], st, t, hips, yaw, speed, t_low + st.period)
+            self._gait_swing(y, feet[y], st, t, hips, yaw, speed, t_low + st.period - p.walk_land_early_s)
 
 
 @dataclass

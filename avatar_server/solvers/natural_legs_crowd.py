@@ -235,7 +235,7 @@ class CrowdLegs:
         out[0], out[1], out[2], out[3], out[6] = S[X:X + 2], S[Z:Z + 2], 0.0, S[YAW:YAW + 2], bend
         f = np.flatnonzero(S[SWING:SWING + 2])
         if f.size:
-            self._swing(f, t, hip_f, yaw, cy, sy, ramp, bend, out.reshape(7, 2 * n))
+            self._swing(f, t, hip_f, yaw, cy, sy, sway, ramp, bend, out.reshape(7, 2 * n))
         out[4] = out[3] + (self.kout2 + self.kout_d2 * ramp)
         out[5] = np.where((w == 0.0) | (w == 1.0), w, _smooth(w))
         rows = np.ascontiguousarray(out.transpose(2, 1, 0))
@@ -337,7 +337,7 @@ class CrowdLegs:
             fs(HEIGHT)[f] = p.lift_m + p.lift_per_m_s * sp
             fs(FIXED)[f] = 0.0
 
-    def _swing(self, f, t, hip_f, yaw, cy, sy, ramp, bend, out) -> None:
+    def _swing(self, f, t, hip_f, yaw, cy, sy, sway, ramp, bend, out) -> None:
         """The feet f in flight (_Rules._swing_pose): their targets into out (7, 2N); a
         swing that is over lands."""
         p, S, fs = self.p, self.S, self._feet
@@ -351,7 +351,8 @@ class CrowdLegs:
             x, z, nyaw = self._neutral(fj, ij, hip_f, yaw, cy, sy)
             left = dur[j] - (t[ij] - t0[j])
             ahead = np.where(0.0 > left, 0.0, left) + fs(AHEAD)[fj]
-            dx, dz = S[VX, ij] * ahead, S[VZ, ij] * ahead
+            w = self.r0.sway_off * sway[ij]  # the part of the sway not extrapolated
+            dx, dz = (S[VX, ij] - w * cy[ij]) * ahead, (S[VZ, ij] + w * sy[ij]) * ahead
             d = _m(math.hypot, dx, dz)
             cap = p.land_ahead_max_m
             far = d > cap
