@@ -138,6 +138,31 @@ def test_walking_landings_do_not_extrapolate_the_sway(geom):
     assert side_whole.mean() - side.mean() > 0.005  # the whole sway throws the feet outwards
 
 
+def _run_landings_ahead(geom, **params):
+    """How far ahead of its hip each foot lands after the first 2.5 s of a 2.6 m/s run
+    whose hips bob with a 0.36 s step period (m)."""
+    n, period = 420, 0.36
+    t = np.arange(n) * DT
+    pos = np.tile(_root0(geom), (n, 1))
+    pos[:, 2] += np.cumsum(2.6 * np.clip(t / 0.6, 0, 1)) * DT
+    pos[:, 1] += 0.03 * np.cos(2 * np.pi * t / period) - 0.06 * geom.standing_hip_height
+    pos[:, 0] += 0.02 * np.cos(np.pi * t / period)
+    legs = NaturalLegs(geom, dataclasses.replace(NaturalLegParams(), **params))
+    sol, _, _ = legs.solve_sequence(axis_rotation("y", np.zeros(n)), pos, FLOOR, t, np.full(n, -1))
+    moving = ~_planted(sol)
+    lands = [(i + 1, k) for k in range(2) for i in range(1, n - 1)
+             if moving[i - 1, k] and not moving[i, k] and t[i + 1] > 2.5]
+    assert len(lands) >= 8
+    return np.array([sol.ball[i, k, 2] - sol.hip[i, k, 2] for i, k in lands])
+
+
+def test_running_feet_land_ahead_of_the_hips(geom):
+    p = NaturalLegParams()
+    ahead = _run_landings_ahead(geom)
+    under = _run_landings_ahead(geom, run_land_frac=0.0)
+    assert ahead.mean() - under.mean() > 0.5 * p.run_land_frac * 0.36 * 2.6
+
+
 def _knee_bend_deg(geom, sol):
     """(F, 2) angle between thigh and shank (0: in line, the straight leg)."""
     thigh = sol.knee - sol.hip

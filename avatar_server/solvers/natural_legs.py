@@ -135,8 +135,8 @@ class NaturalLegParams:
     gait_sway_m_s: float = 0.03  # sideways sway at the bob minimum weaker than this: the feet just alternate (m/s)
     gait_land_frac: float = 0.5  # a gait step lands this many step periods of velocity ahead of neutral
     run_speed_m_s: float = 1.6  # above this speed the minimum is mid-stance (running): that foot lifts next
-    run_land_frac: float = 0.0  # running: the step lands this many periods of velocity ahead of neutral
-    run_land_early_s: float = 0.14  # running: the swinging foot lands this long before the next minimum (s)
+    run_land_frac: float = 0.15  # running: the step lands this many periods of velocity ahead of neutral
+    run_land_early_s: float = 0.18  # running: the swinging foot lands this long before the next minimum (s)
     walk_land_early_s: float = 0.05  # walking: the swinging foot lands this long before the next minimum (s)
     gait_hold_periods: float = 1.5  # without a bob minimum for this many periods, stepping falls back to triggers
     swing_catch_s: float = 0.08  # a gait foot still swinging when it should have landed lands within this (s)
