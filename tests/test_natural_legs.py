@@ -106,18 +106,25 @@ def test_walking_forward_alternates_steps_planted_feet_fixed_and_keep_up(geom):
     assert hip_ankle.max() < 0.8
 
 
-def _walk_landings(geom, **params):
-    """Landings after the first 2 s of a 1.2 m/s walk: (how long before the next bob minimum
-    (s), the ball's sideways distance from the pelvis (m)) of each."""
-    n = 480
-    pos = _walk(geom, n)
+def _landings(geom, pos, after_s, **params):
+    """Solve the pelvis path pos (60 Hz, facing +Z) with the given parameters: (solution,
+    times, the (frame, foot) of each landing after ``after_s``)."""
+    n = len(pos)
     t = np.arange(n) * DT
     legs = NaturalLegs(geom, dataclasses.replace(NaturalLegParams(), **params))
     sol, _, _ = legs.solve_sequence(axis_rotation("y", np.zeros(n)), pos, FLOOR, t, np.full(n, -1))
     moving = ~_planted(sol)
     lands = [(i + 1, k) for k in range(2) for i in range(1, n - 1)
-             if moving[i - 1, k] and not moving[i, k] and t[i + 1] > 2.0]
+             if moving[i - 1, k] and not moving[i, k] and t[i + 1] > after_s]
     assert len(lands) >= 8
+    return sol, t, lands
+
+
+def _walk_landings(geom, **params):
+    """Landings after the first 2 s of a 1.2 m/s walk: (how long before the next bob minimum
+    (s), the ball's sideways distance from the pelvis (m)) of each."""
+    pos = _walk(geom, 480)
+    sol, t, lands = _landings(geom, pos, 2.0, **params)
     before = np.array([(0.25 - t[i]) % 0.5 for i, _ in lands])  # the bob's minima: t = 0.25 + 0.5 j
     before = np.where(before < 0.25, before, before - 0.5)
     side = np.array([abs(sol.ball[i, k, 0] - pos[i, 0]) for i, k in lands])
@@ -147,12 +154,7 @@ def _run_landings_ahead(geom, **params):
     pos[:, 2] += np.cumsum(2.6 * np.clip(t / 0.6, 0, 1)) * DT
     pos[:, 1] += 0.03 * np.cos(2 * np.pi * t / period) - 0.06 * geom.standing_hip_height
     pos[:, 0] += 0.02 * np.cos(np.pi * t / period)
-    legs = NaturalLegs(geom, dataclasses.replace(NaturalLegParams(), **params))
-    sol, _, _ = legs.solve_sequence(axis_rotation("y", np.zeros(n)), pos, FLOOR, t, np.full(n, -1))
-    moving = ~_planted(sol)
-    lands = [(i + 1, k) for k in range(2) for i in range(1, n - 1)
-             if moving[i - 1, k] and not moving[i, k] and t[i + 1] > 2.5]
-    assert len(lands) >= 8
+    sol, _, lands = _landings(geom, pos, 2.5, **params)
     return np.array([sol.ball[i, k, 2] - sol.hip[i, k, 2] for i, k in lands])
 
 
