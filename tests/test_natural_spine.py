@@ -153,3 +153,25 @@ def test_both_rodrigues_paths_give_the_same_sums(model, scale, monkeypatch):
         monkeypatch.setattr(ns, "_PHASOR_MIN", 1)
         phasor = ns._rodrigues_sums(m, r)
         np.testing.assert_allclose(phasor, sine, rtol=0, atol=1e-14)
+
+
+def test_the_spine_solve_is_close_to_its_converged_solution_on_real_motion():
+    """Too few steps leave the solve short of convergence, and by how much changes from one
+    frame to the next: the thorax then jumps (1-2 cm at four steps in the dev clips, which
+    the elbows amplify). On the bundled sitting clip the default steps put vt1 within
+    3.5 mm of the converged solve in 99 % of the frames (four steps: 4.4 mm)."""
+    from avatar_server.offline import bundled_recordings_dir, solver_inputs
+    from avatar_server.recording.format import read_recording
+    from avatar_server.solvers.natural import NaturalSolver
+    from avatar_server.solvers.natural_spine import NaturalSpineParams
+
+    rec = read_recording(bundled_recordings_dir() / "cmu_75_17_sit.avrec")
+    frames = rec.frames()
+    skel, mounts = solver_inputs(rec.header)
+    vt1 = {}
+    for it in (NaturalSpineParams().iterations, 30):
+        pose = NaturalSolver(skel, mounts, rec.header.floor_y_m,
+                             spine_params=NaturalSpineParams(iterations=it)).solve_sequence(frames)
+        vt1[it] = pose.world(skel)[1][:, skel.index("vt1")]
+    off = np.linalg.norm(vt1[NaturalSpineParams().iterations] - vt1[30], axis=-1)
+    assert np.percentile(off, 99) < 0.0035, np.percentile(off, 99)

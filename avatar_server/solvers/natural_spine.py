@@ -61,7 +61,7 @@ class NaturalSpineParams:
     neck_share: float = 0.65
     prior_weight_m: float = 0.05  # how strongly (m of skull-base error per rad) the bend prior holds
     damping: float = 1e-5  # Levenberg-Marquardt damping (m^2 per rad^2)
-    iterations: int = 4
+    iterations: int = 5
 
 
 @dataclass(frozen=True)
