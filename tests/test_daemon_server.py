@@ -444,3 +444,46 @@ def test_graceful_stop_tells_clients_and_closes_with_going_away():
             assert ws.close_code == 1001
 
     asyncio.run(main())
+
+
+def test_a_client_that_reads_nothing_is_cut_off_by_events_and_the_others_get_every_event_in_order():
+    from avatar_server.daemon.broadcast import MAX_QUEUED_EVENTS
+
+    cfg = make_config(write_limit_bytes=4096, send_buffer_bytes=4096)
+    n_events = MAX_QUEUED_EVENTS + 60
+
+    async def main():
+        async with running(cfg) as srv:
+            async with connect(url(srv), compression=None, close_timeout=1.0) as ws:
+                dec = ClientDecoder()
+                hello = await recv_until(ws, dec, lambda m: isinstance(m, Hello))
+                stalled = stalled_client(srv.port)
+                try:
+                    # its socket fills with frames until they wait in user space
+                    deadline = time.monotonic() + 10
+                    while True:
+                        conns = {c.id: srv._connections[c.id] for c in srv.broadcaster.clients.values()}
+                        stuck = [cid for cid, conn in conns.items() if conn.transport.get_write_buffer_size() > 0]
+                        if stuck or time.monotonic() > deadline:
+                            break
+                        await asyncio.sleep(0.05)
+                    assert stuck, "the stalled client's socket never filled"
+                    aid = hello.avatars[0].avatar_id
+                    for _ in range(n_events):
+                        srv._replay_event(aid)
+                        await asyncio.sleep(0)
+                    got = 0
+                    while got < n_events:
+                        m = dec.decode(await asyncio.wait_for(ws.recv(), 5))
+                        if isinstance(m, Event) and m.kind == EventKind.REPLAY_STATE:
+                            got += 1
+                    await asyncio.sleep(0.3)
+                    # the reader got all of them; the stalled client was cut off, not buffered for
+                    assert stuck[0] not in srv.broadcaster.clients and stuck[0] not in srv._connections
+                    assert len(srv.broadcaster.clients) == 1
+                    f = await recv_until(ws, dec, lambda m: isinstance(m, FrameMessage))
+                    assert not f.resync
+                finally:
+                    stalled.close()
+
+    asyncio.run(main())
