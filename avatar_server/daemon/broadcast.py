@@ -104,6 +104,7 @@ class Client:
         self.direct = direct
         self.sending = False  # the task is awaiting the socket: a direct write would overtake it
         self.events: deque[bytes] = deque()  # told, not yet sent: they go before the next frame
+        self.on_error: Callable[[Client, BaseException], None] | None = None
         self.stats = stats
         self.subscription = subscription  # None: every avatar
         self.rate_hz = rate_hz  # None: every tick
@@ -192,19 +193,38 @@ class Client:
             self._slot_tick = None
         return hit
 
-    def can_send_now(self) -> bool:
-        """True if the slot can go out synchronously, in order, with nothing waiting before it."""
+    def direct_ready(self) -> bool:
+        """A message written now goes out in order, with nothing of this client's before it."""
         d = self.direct
-        return d is not None and not self.sending and not self.events and self.rate_hz is None and d.ready()
+        return d is not None and not self.sending and not self.events and d.ready()
 
-    def send_now(self, assemble: Assemble, metrics: Metrics, now: float) -> None:
-        """Write the slot's message synchronously (only when :meth:`can_send_now`)."""
+    def can_send_now(self) -> bool:
+        """True if the slot can go out synchronously (no rate limit to honour)."""
+        return self.rate_hz is None and self.direct_ready()
+
+    def write_direct(self, msg: bytes) -> bool:
+        """Write msg synchronously; False if that failed, and the client falls back to its
+        task for good, starting again from keyframes (the message may not have gone)."""
+        try:
+            self.direct.write(msg)
+            return True
+        except Exception as e:  # noqa: BLE001 - the task's own send reports the failure
+            log.debug("direct send failed", extra={"client": self.id, "error": repr(e)})
+            self.direct = None
+            self.sent_frame.clear()
+            return False
+
+    def send_now(self, assemble: Assemble, metrics: Metrics, now: float) -> bool:
+        """Write the slot's message synchronously (only when :meth:`can_send_now`); False
+        if the write failed."""
         got = self.take_message(assemble)
         if got is None:
-            return
+            return True
         msg, newest = got
-        self.direct.write(msg)
+        if not self.write_direct(msg):
+            return False
         self._sent(msg, newest, metrics, now)
+        return True
 
     def _sent(self, msg: bytes, newest: float, metrics: Metrics, now: float) -> None:
         self.stats.frames_sent += 1
@@ -255,7 +275,6 @@ class Broadcaster:
     clock: Callable[[], float] = time.monotonic
     clients: dict[int, Client] = field(default_factory=dict)
     _next_id: int = 1
-    _on_error: dict[int, Callable[[Client, BaseException], None] | None] = field(default_factory=dict)
 
     def add(self, send: Callable[[bytes], Awaitable[None]], *, on_error: Callable[[Client, BaseException], None]
             | None = None, direct: DirectSend | None = None) -> Client:
@@ -265,23 +284,22 @@ class Broadcaster:
         stats = ClientStats()
         self.metrics.clients[cid] = stats
         c = Client(cid, send, stats, direct=direct)
+        c.on_error = on_error
         self.clients[cid] = c
-        self._on_error[cid] = on_error
-        c.task = asyncio.get_running_loop().create_task(self._run(c, on_error), name=f"send-{cid}")
+        c.task = asyncio.get_running_loop().create_task(self._run(c), name=f"send-{cid}")
         return c
 
-    async def _run(self, c: Client, on_error) -> None:
+    async def _run(self, c: Client) -> None:
         try:
             await c.run(self.assemble, self.metrics, self.clock)
         except asyncio.CancelledError:
             raise
         except Exception as e:  # a closed socket ends this client only
-            if on_error is not None:
-                on_error(c, e)
+            if c.on_error is not None:
+                c.on_error(c, e)
 
     async def remove(self, c: Client) -> None:
         self.clients.pop(c.id, None)
-        self._on_error.pop(c.id, None)
         self.metrics.clients.pop(c.id, None)
         if c.task is not None and not c.task.done():
             c.task.cancel()
@@ -300,13 +318,8 @@ class Broadcaster:
             if c.can_send_now():
                 if now is None:
                     now = self.clock()
-                try:
-                    c.send_now(self.assemble, self.metrics, now)
+                if c.send_now(self.assemble, self.metrics, now):
                     continue
-                except Exception as e:  # noqa: BLE001 - the task's own send reports the failure
-                    log.debug("direct send failed", extra={"client": c.id, "error": repr(e)})
-                    c.direct = None
-                    c.sent_frame.clear()  # that message may not have gone: start again from keyframes
             c.wake.set()
 
     def tell(self, message: bytes) -> None:
@@ -315,22 +328,15 @@ class Broadcaster:
         frame. A client with MAX_QUEUED_EVENTS unsent is reported to its ``on_error`` with
         :class:`ClientTooSlow` and gets no more."""
         for c in list(self.clients.values()):
-            d = c.direct
-            if d is not None and not c.events and not c.sending and d.ready():
-                try:
-                    d.write(message)
-                    continue
-                except Exception as e:  # noqa: BLE001 - fall back to the task, which reports failures
-                    log.debug("direct send failed", extra={"client": c.id, "error": repr(e)})
-                    c.direct = None
-                    c.sent_frame.clear()
+            if c.direct_ready() and c.write_direct(message):
+                continue
             if len(c.events) >= MAX_QUEUED_EVENTS:
                 self.clients.pop(c.id, None)
                 if c.task is not None:
                     c.task.cancel()
-                on_error = self._on_error.pop(c.id, None)
-                if on_error is not None:
-                    on_error(c, ClientTooSlow(f"client {c.id} left {len(c.events)} events unread"))
+                if c.on_error is not None:
+                    c.on_error(c, ClientTooSlow(f"client {c.id} left {len(c.events)} events unread"))
+                    c.on_error = None  # reported once
                 continue
             c.events.append(message)
             c.wake.set()

@@ -121,7 +121,7 @@ class NaturalArmParams:
 
 
 def smoothstep(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    t = np.clip((np.asarray(x) - lo) / (hi - lo), 0.0, 1.0)
+    t = _clip((np.asarray(x) - lo) / (hi - lo), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
 
 
@@ -365,8 +365,7 @@ def _reach_with_clavicle(clav: np.ndarray, sc: np.ndarray, sh: np.ndarray, wrist
     need = np.arctan2(b_sin, a_cos) - np.arccos(_clip(c / np.maximum(np.hypot(a_cos, b_sin), 1e-12), -1.0, 1.0))
     soft = REACH_SOFT_M / np.maximum(length, 1e-3)  # the soft corner, as an angle
     turn = max_rad - _soft_max0(max_rad - _soft_max0(need, soft), soft)
-    fade = _clip((lever / np.maximum(length, 1e-12) - 0.05) / 0.15, 0.0, 1.0)  # smoothstep(sin, 0.05, 0.2)
-    turn = turn * (fade * fade * (3.0 - 2.0 * fade))
+    turn = turn * smoothstep(lever / np.maximum(length, 1e-12), 0.05, 0.2)
     k = _skew(cross(v, n) / np.maximum(lever, 1e-12)[..., None])
     st, ct = np.sin(turn)[..., None, None], np.cos(turn)[..., None, None]
     rot = np.eye(3) + st * k + (1.0 - ct) * (k @ k)  # left space
