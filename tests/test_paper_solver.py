@@ -11,8 +11,10 @@ from avatar_server.sensors import Role
 from avatar_server.skeleton import BodyDimensions, build_skeleton
 from avatar_server.solvers import make_solver
 from avatar_server.solvers.arms import ArmGeometry, elevation_azimuth
+from avatar_server.solvers.legs import KneelParams
 from avatar_server.solvers.paper import PaperSolver, hold_invalid
 from avatar_server.solvers.pose import Posture
+from avatar_server.transforms import axis_rotation
 
 FINGERS_AND_TOES = ("carpometacarpal", "metacarpophalangeal", "interphalangeal")
 
@@ -135,21 +137,30 @@ def _kneel_sweep(skel, mounts, depth=0.6, n=2000):
     return frames_from_segments(mounts, seg_rot, seg_pos), drop
 
 
-def test_kneel_sweep_goes_down_through_the_states_and_back_without_chatter(body):
+@pytest.mark.parametrize("follow_m", [np.inf, KneelParams().follow_m])
+def test_kneel_sweep_goes_down_through_the_states_and_back_without_chatter(body, follow_m):
     skel, mounts = body
     frames, _ = _kneel_sweep(skel, mounts)
-    pose = PaperSolver(skel, mounts).solve_sequence(frames)
+    params = KneelParams(follow_m=follow_m)
+    pose = PaperSolver(skel, mounts, kneel=params).solve_sequence(frames)
     changes = np.flatnonzero(np.diff(pose.posture))
     path = [int(pose.posture[0])] + [int(pose.posture[i + 1]) for i in changes]
     assert path == [Posture.STANDING, Posture.KNEE_BENDING, Posture.KNEE_ON_GROUND, Posture.KNEE_BENDING,
                     Posture.STANDING]
     _, world = pose.world(skel)
-    # the balls of the feet stay pinned while kneeling, on the floor
     kneel = pose.posture != Posture.STANDING
+    sensor_root = segment_frames(frames, mounts)[1][:, Role.PELVIS]
+    drift = np.linalg.norm((pose.root_pos_m - sensor_root)[:, [0, 2]], axis=-1)
     for side in "lr":
         ball = world[kneel, skel.index(f"{side}_metatarsophalangeal")]
-        assert np.ptp(ball, axis=0).max() < 1e-9
-        assert abs(ball[:, 1]).max() < 1e-6
+        assert abs(ball[:, 1]).max() < 1e-6  # on the floor
+        moved = np.linalg.norm(np.diff(ball, axis=0), axis=-1) > 1e-12
+        if np.isinf(follow_m):  # pinned, as in the paper, while the root drifts from the user
+            assert not moved.any()
+            assert drift.max() > 0.2
+        else:  # the avatar stays with the user: the balls slide only once the root is follow_m away
+            assert drift.max() < follow_m + 1e-9
+            assert moved.any() and (drift[kneel][1:][moved] > follow_m - 1e-9).all()
     # knees come down onto the floor, never through it
     knees = world[:, skel.indices("l_knee", "r_knee"), 1]
     assert knees.min() > 0.0 and knees.min() < 0.06
@@ -158,7 +169,7 @@ def test_kneel_sweep_goes_down_through_the_states_and_back_without_chatter(body)
     inside = np.ones(len(steps), dtype=bool)
     inside[changes] = False
     fine, _ = _kneel_sweep(skel, mounts, n=4000)
-    fine_pose = PaperSolver(skel, mounts).solve_sequence(fine)
+    fine_pose = PaperSolver(skel, mounts, kneel=params).solve_sequence(fine)
     fine_steps = rotation_steps_deg(fine_pose.local_rot)
     fine_inside = np.ones(len(fine_steps), dtype=bool)
     fine_inside[np.flatnonzero(np.diff(fine_pose.posture))] = False
@@ -171,6 +182,65 @@ def test_kneel_sweep_goes_down_through_the_states_and_back_without_chatter(body)
     # the paper's state changes are not blended (the natural solver blends): the ankle
     # snaps from flat-footed to its fixed 90 degrees on entering knee bending
     assert steps[changes].max() < 60.0
+
+
+def test_a_user_who_shuffles_sideways_on_their_knees_keeps_their_avatar(body):
+    skel, mounts = body
+    n = 2000
+    seg_rot, seg_pos = _rest_segments(skel, mounts, n)
+    t = np.linspace(0, 1, n)
+    seg_pos[:, :, 1] -= 0.6 * np.sin(np.pi * t)[:, None]
+    side = 0.3 * np.clip((t - 0.35) / 0.3, 0.0, 1.0)  # 30 cm to the left, on the knees
+    seg_pos[:, :, 0] += side[:, None]
+    frames = frames_from_segments(mounts, seg_rot, seg_pos)
+    sensor_root = segment_frames(frames, mounts)[1][:, Role.PELVIS]
+    drift = {}
+    for follow_m in (np.inf, KneelParams().follow_m):
+        pose = PaperSolver(skel, mounts, kneel=KneelParams(follow_m=follow_m)).solve_sequence(frames)
+        ground = pose.posture == Posture.KNEE_ON_GROUND
+        assert ground[(t > 0.4) & (t < 0.6)].all()
+        drift[follow_m] = np.linalg.norm((pose.root_pos_m - sensor_root)[ground][:, [0, 2]], axis=-1)
+        _, world = pose.world(skel)
+        knees = world[ground][:, skel.indices("l_knee", "r_knee")]
+        assert np.ptp(knees[..., 1], axis=0).max() < 1e-9  # on the floor throughout
+        if np.isfinite(follow_m):  # the knees shuffle along with the user
+            assert np.ptp(knees[..., 0], axis=0).min() > 0.25
+    assert drift[np.inf].max() > 0.29  # the paper's avatar stays where the knees came down
+    assert drift[KneelParams().follow_m].max() < KneelParams().follow_m + 1e-9
+
+
+def test_on_the_ground_the_thighs_turn_by_the_papers_angle_and_sink_with_the_hips(body):
+    skel, mounts = body
+    solver = PaperSolver(skel, mounts)
+    seg_rot, seg_pos = _rest_segments(skel, mounts, 1)
+
+    def tick(pelvis_shift):
+        pos = seg_pos.copy()
+        pos[:, :] += pelvis_shift
+        pose = solver.solve(frames_from_segments(mounts, seg_rot, pos))
+        return pose, pose.world(skel)[1][0]
+
+    for drop in np.linspace(0.0, 0.6, 600):  # down until a knee is on the ground
+        pose, world = tick([0.0, -drop, 0.0])
+        if pose.posture[0] == Posture.KNEE_ON_GROUND:
+            break
+    assert pose.posture[0] == Posture.KNEE_ON_GROUND
+    hip, knee = world[skel.index("l_hip")], world[skel.index("l_knee")]
+    phi0 = np.arctan2(hip[2] - knee[2], hip[1] - knee[1])  # the thigh from upright on contact
+    u = np.hypot(hip[2] - knee[2], hip[1] - knee[1])  # seen from the side
+    # the sensor's hip moved on the thigh's circle about the knee: the thigh points at it
+    for phi in np.radians(np.linspace(-40.0, 40.0, 81)):
+        target = knee + axis_rotation("x", -phi) @ (hip - knee)  # (forward: +Z)
+        pose, world = tick(np.array([0.0, -drop, 0.0]) + (target - hip))
+        assert np.abs(world[skel.index("l_hip")] - target).max() < 1e-9
+    # sitting back towards the heels, inside that circle: the hips come down near the sensor's,
+    # where the paper's a4 = arcsin(K/u) alone keeps them on the circle, high above
+    back, down = 0.2, 0.12
+    pose, world = tick(np.array([0.0, -drop - down, -back]))
+    sensor_hip_y = hip[1] - down
+    paper_hip_y = knee[1] + u * np.cos(phi0 + np.arcsin(-back / u))
+    ours = abs(world[skel.index("l_hip")][1] - sensor_hip_y)
+    assert ours < 0.7 * abs(paper_hip_y - sensor_hip_y)
 
 
 def test_sequence_solve_equals_tick_by_tick(body):

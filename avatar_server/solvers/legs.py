@@ -15,8 +15,10 @@ Reading of the paper (docs/solvers.md, "Kneeling"):
   recomputed (Root' = Root B^-1 B0) so the pinned toes stay put.
 - Knee on ground, entered when a knee comes down to the floor: the lower legs
   stay fixed, the thigh turns about the knee by a4 = arcsin(K/u) with K the
-  pelvis sensor's horizontal displacement since entry, and the root is
-  recomputed the same way.
+  pelvis sensor's horizontal displacement since entry (taken with the sensor's
+  hip height, so the hips can also sink), and the root is recomputed the same way.
+- The recomputed root may drift ``KneelParams.follow_m`` from the sensor's; beyond
+  that the pins slide after the user.
 - Back up through the same states, with hysteresis on each threshold.
 """
 
@@ -41,12 +43,19 @@ Z_AXIS = np.array([0.0, 0.0, 1.0])
 
 @dataclass(frozen=True)
 class KneelParams:
-    """Thresholds of the kneeling state machine (fractions of the standing hip height)."""
+    """Thresholds of the kneeling state machine (fractions of the standing hip height).
+
+    ``follow_m``: in the kneeling states the recomputed root (Root' = Root B^-1 B0) may
+    drift this far from where the pelvis sensor puts it, horizontally (m); beyond that the
+    pinned feet and knees slide after the user, so a user who moves about on their knees
+    keeps their avatar (the paper leaves this to future work). ``inf``: pinned for good.
+    """
 
     bend_enter: float = 0.60
     bend_exit: float = 0.66
     knee_contact_m: float = 0.05  # knee joint centre height above the floor when the knee is down
     ground_exit_m: float = 0.04  # the hips must rise this much above their knee-down height to leave
+    follow_m: float = 0.02  # how far the recomputed root may drift from the sensor's, horizontally
 
 
 @dataclass(frozen=True)
@@ -276,12 +285,23 @@ def solve_knee_bending(geom: LegGeometry, state: LegState, root_rot: np.ndarray,
 
 def solve_knee_on_ground(geom: LegGeometry, state: LegState, root_rot: np.ndarray, root_pos: np.ndarray,
                          floor_y: float) -> LegSolution:
-    """Lower legs frozen; the thighs turn about the knees by arcsin(K/u)."""
+    """Lower legs frozen; the thighs turn about the knees by a4.
+
+    The paper's a4 = arcsin(K/u), K the pelvis sensor's horizontal displacement since
+    contact, is the turn of a thigh whose hip moves on its circle about the knee. We
+    take a4 as the turn, seen from the side, from the hip on contact towards the point K
+    ahead of it at the sensor's hip height: the same angle on that circle; off it, as
+    when the user sits back towards the heels, the thigh leans further and the hips come
+    down nearer the sensor's.
+    """
     head = _heading(state.heading_pin)
     fwd = head[..., 2]
-    k_disp = np.sum((root_pos - state.pelvis_on_entry) * fwd, axis=-1)  # (B,)
-    u = np.linalg.norm(geom.thigh, axis=-1)
-    a4 = np.arcsin(np.clip(k_disp[:, None] / u[None, :], -1.0, 1.0))  # (B, 2)
+    k_disp = np.sum((root_pos - state.pelvis_on_entry) * fwd, axis=-1)  # (B,) K
+    hip_y = root_pos[:, None, 1] + np.einsum("bj,kj->bk", root_rot[:, 1], geom.hip_in_root)  # the sensor's hips
+    contact = -np.einsum("bkij,kj->bki", state.thigh_on_entry, geom.thigh)  # knee -> hip on contact
+    k_contact = np.sum(contact * fwd[:, None], axis=-1)
+    a4 = (np.arctan2(k_contact + k_disp[:, None], hip_y - state.knee_fixed[..., 1])
+          - np.arctan2(k_contact, contact[..., 1]))  # (B, 2)
     turn = head[:, None] @ axis_rotation("x", a4) @ np.swapaxes(head, -1, -2)[:, None]
     thigh_rot = turn @ state.thigh_on_entry
     knee = state.knee_fixed
@@ -289,6 +309,21 @@ def solve_knee_on_ground(geom: LegGeometry, state: LegState, root_rot: np.ndarra
     local = _locals_from_world(root_rot, thigh_rot, state.lower_fixed, head)
     new_root = (hip - np.einsum("bij,kj->bki", root_rot, geom.hip_in_root)).mean(axis=1)
     return LegSolution(local, new_root, state.ball_pin.copy(), knee, thigh_rot, state.lower_fixed.copy(), hip)
+
+
+def _follow_shift(drift: np.ndarray, radius: float) -> np.ndarray:
+    """(..., 3) horizontal shift that brings a root drift (recomputed root minus the sensor's)
+    back within ``radius`` metres horizontally; zero within it."""
+    d = drift * np.array([1.0, 0.0, 1.0])
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    return -d * np.maximum(0.0, 1.0 - radius / np.maximum(n, 1e-12))
+
+
+def _shift(sol: LegSolution, shift: np.ndarray) -> None:
+    """Move a solution's world positions by (B, 3) ``shift`` (in place)."""
+    sol.root_pos += shift
+    for a in (sol.ball, sol.knee, sol.hip):
+        a += shift[:, None]
 
 
 def _select(mask: np.ndarray, a: LegSolution, b: LegSolution) -> LegSolution:
@@ -374,69 +409,43 @@ class PaperLegs:
         if np.any(st.posture == Posture.KNEE_ON_GROUND):
             ground = solve_knee_on_ground(g, st, root_rot, root_pos, floor_y)
             sol = _select(st.posture == Posture.KNEE_ON_GROUND, ground, sol)
+        if np.isfinite(p.follow_m) and np.any(st.posture != Posture.STANDING):
+            shift = _follow_shift(sol.root_pos - root_pos, p.follow_m)
+            shift[st.posture == Posture.STANDING] = 0.0
+            self._slide(slice(None), shift)
+            _shift(sol, shift)
         return sol
 
-    def solve_sequence(self, root_rot: np.ndarray, root_pos: np.ndarray, floor_y: float,
-                       chunk: int = 256) -> tuple[LegSolution, np.ndarray]:
+    def _slide(self, rows, shift: np.ndarray) -> None:
+        """Move the pinned feet and knees by (B, 3) ``shift``: the avatar follows the user."""
+        self.state.ball_pin[rows] += shift[:, None]
+        self.state.knee_fixed[rows] += shift[:, None]
+
+    def solve_sequence(self, root_rot: np.ndarray, root_pos: np.ndarray,
+                       floor_y: float) -> tuple[LegSolution, np.ndarray]:
         """F consecutive frames of one avatar from a fresh state; the same result as F
-        calls of :meth:`solve`, but each stretch between state changes is solved in one
-        vectorized call. Returns (solution, posture (F,))."""
+        calls of :meth:`solve`. Standing stretches are solved in one vectorized call; the
+        kneeling states, whose pins follow the user frame by frame, tick by tick.
+        Returns (solution, posture (F,))."""
         n = len(root_pos)
         self.reset(1)
-        p, g = self.params, self.geom
-        hip_h = self._hip_height(root_rot, root_pos, floor_y)
-        ratio = hip_h / g.standing_hip_height
-        out = solve_standing(g, root_rot, root_pos, floor_y)
+        ratio = self._hip_height(root_rot, root_pos, floor_y) / self.geom.standing_hip_height
+        out = solve_standing(self.geom, root_rot, root_pos, floor_y)
         posture = np.zeros(n, dtype=np.int64)
-        st = self.state
-        i, state = 0, Posture.STANDING
+        i = 0
         while i < n:
-            if state == Posture.STANDING:
-                idx = np.flatnonzero(ratio[i:] < p.bend_enter)
-                if len(idx) == 0:
+            down = np.flatnonzero(ratio[i:] < self.params.bend_enter)
+            if not len(down):
+                break
+            i += int(down[0])
+            while i < n:  # from entering knee bending until standing again
+                sol = self.solve(root_rot[i : i + 1], root_pos[i : i + 1], floor_y)
+                _write(out, sol, slice(i, i + 1), slice(0, 1))
+                posture[i] = self.state.posture[0]
+                i += 1
+                if posture[i - 1] == Posture.STANDING:
                     break
-                i += int(idx[0])
-                self._pin(slice(0, 1), out, slice(i, i + 1), root_rot, hip_h)
-                state = Posture.KNEE_BENDING
-                continue
-            seg = slice(i, min(n, i + chunk))
-            m = seg.stop - seg.start
-            view = _broadcast_state(st, m)
-            if state == Posture.KNEE_BENDING:
-                sol = solve_knee_bending(g, view, root_rot[seg], root_pos[seg], floor_y, p)
-                leave = ratio[seg] > p.bend_exit
-                leave[0] = False
-                down = sol.knee[..., 1].min(axis=1) - floor_y < p.knee_contact_m + CONTACT_TOLERANCE_M
-                ev = np.flatnonzero(leave | down)
-            else:
-                sol = solve_knee_on_ground(g, view, root_rot[seg], root_pos[seg], floor_y)
-                rise = hip_h[seg] > st.hip_height_on_entry[0] + p.ground_exit_m
-                rise[0] = False
-                ev = np.flatnonzero(rise)
-            k = int(ev[0]) if len(ev) else m
-            _write(out, sol, slice(i, i + k), slice(0, k))
-            posture[i : i + k] = state
-            if not len(ev):
-                i += m
-                continue
-            t = i + k
-            if state == Posture.KNEE_ON_GROUND:
-                state = Posture.KNEE_BENDING
-            elif leave[k]:
-                state = Posture.STANDING
-                st.posture[0] = Posture.STANDING
-                posture[t] = Posture.STANDING
-                t += 1
-            else:
-                self._touch(slice(0, 1), sol, slice(k, k + 1), root_pos[seg], hip_h[seg])
-                state = Posture.KNEE_ON_GROUND
-            i = t
         return out, posture
-
-
-def _broadcast_state(st: LegState, m: int) -> LegState:
-    return LegState(**{f: np.broadcast_to(getattr(st, f)[:1], (m,) + getattr(st, f).shape[1:])
-                       for f in st.__dataclass_fields__})
 
 
 def _write(dst: LegSolution, src: LegSolution, rows: slice, src_rows: slice) -> None:
