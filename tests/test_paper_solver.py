@@ -77,6 +77,36 @@ def test_wrist_reaches_reachable_targets_and_hand_takes_sensor_orientation(body)
         assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 0.5
 
 
+def test_a_clavicle_turns_only_for_hands_beyond_the_straight_arm(body):
+    skel, mounts = body
+    n = 400
+    seg_rot, seg_pos = _rest_segments(skel, mounts, n)
+    sh = skel.rest_positions_m[skel.index("l_shoulder")]
+    out = np.array([0.6, -0.2, 0.77])
+    out /= np.linalg.norm(out)  # out to the side, forward and a little down
+    length = ArmGeometry(skel, "l").length
+    reach = np.linspace(0.8, 1.3, n) * length  # from well in reach to 30 % beyond the arm
+    seg_pos[:, Role.LEFT_HAND] = sh + reach[:, None] * out
+    frames = frames_from_segments(mounts, seg_rot, seg_pos)
+    pose = PaperSolver(skel, mounts).solve_sequence(frames)
+    fixed = PaperSolver(skel, mounts, reach_clavicle_deg=0.0).solve_sequence(frames)
+    _, world = pose.world(skel)
+    _, world_fixed = fixed.world(skel)
+    wrist, sc = skel.index("l_radiocarpal"), skel.index("l_sternoclavicular")
+    err = np.linalg.norm(world[:, wrist] - seg_pos[:, Role.LEFT_HAND], axis=-1)
+    err_fixed = np.linalg.norm(world_fixed[:, wrist] - seg_pos[:, Role.LEFT_HAND], axis=-1)
+    turn = np.degrees(np.arccos(np.clip((np.trace(pose.local_rot[:, sc], axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    in_reach = reach < length - 1e-3
+    assert (turn[in_reach] == 0).all() and err[in_reach].max() < 1e-3  # the paper's arm alone
+    beyond = ~in_reach & (err_fixed > 0.02)
+    assert beyond.sum() > 50 and (err[beyond] < err_fixed[beyond] - 0.02).all()
+    assert err[(reach > length) & (reach < 1.04 * length)].max() < 2e-3  # a shrug brings these in
+    assert turn.max() <= 45.0 + 1e-9 and turn.max() > 40.0  # then it stops at its limit
+    # and never jumps on the way (steepest, 3.3 degrees per 0.7 mm step, just before the cap,
+    # where the target's sphere turns tangent to the shoulder's circle)
+    assert np.abs(np.diff(turn)).max() < 4.5
+
+
 def test_elevation_azimuth_maps_rest_axis_onto_target(body):
     skel, _ = body
     arm = ArmGeometry(skel, "l")

@@ -1,8 +1,10 @@
 """``--solver paper``: the original avatar driver, as the paper describes it.
 
 Root from the pelvis sensor; head and spine by an even spread; arms by two-bone
-IK with elevation/azimuth and a constant 45-degree elbow swivel; legs by the
-natural stance and the kneeling state machine; fingers relaxed, curled by grip.
+IK with elevation/azimuth and a constant 45-degree elbow swivel (a clavicle turns
+only for a hand beyond the straight arm); legs by the natural stance and the
+kneeling state machine, whose pins follow a user who moves about on their knees;
+fingers relaxed, curled by grip.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import numpy as np
 from ..calibration import Mount, segment_frames
 from ..sensors import Role, SensorFrames
 from ..skeleton import Skeleton
-from .arms import ArmGeometry, shoulder_position, solve_arm_paper
+from .arms import ArmGeometry, clavicle_for_reach, shoulder_position, solve_arm_paper
 from .fingers import BothHands, HandGeometry, solve_both_hands
 from .inputs import HeldSamples, hold_invalid
 from .legs import KneelParams, LegGeometry, PaperLegs
@@ -35,6 +37,7 @@ class PaperSolver:
     mounts: dict[Role, Mount]
     floor_y_m: float = 0.0
     kneel: KneelParams = field(default_factory=KneelParams)
+    reach_clavicle_deg: float = 45.0  # how far a clavicle may turn to reach a hand beyond the arm (0: at rest)
     name: str = "paper"
 
     def __post_init__(self) -> None:
@@ -76,7 +79,12 @@ class PaperSolver:
             self.spine, root_rot, pose.root_pos_m, seg_rot[:, Role.HEAD], seg_pos[:, Role.HEAD], local
         )
         for k, (arm, role) in enumerate(zip(self.arms, (Role.LEFT_HAND, Role.RIGHT_HAND), strict=True)):
-            sh_pos, parent_rot = shoulder_position(arm, vt1_rot, vt1_pos)
+            clavicle = None
+            if self.reach_clavicle_deg:
+                wrist = np.einsum("bji,bj->bi", vt1_rot, seg_pos[:, role] - vt1_pos)
+                clavicle = clavicle_for_reach(arm, wrist, np.radians(self.reach_clavicle_deg))
+                local[:, arm.joints[0]] = clavicle
+            sh_pos, parent_rot = shoulder_position(arm, vt1_rot, vt1_pos, clavicle)
             pose.reached[:, k] = solve_arm_paper(arm, parent_rot, sh_pos, seg_pos[:, role], seg_rot[:, role], local)
         solve_both_hands(self.hands, frames.grip, local)
 
