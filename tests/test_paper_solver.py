@@ -8,12 +8,13 @@ from solver_helpers import frames_from_segments, rest_frames, rotation_steps_deg
 
 from avatar_server.calibration import SEGMENT_JOINT, segment_frames, typical_mounts
 from avatar_server.sensors import Role
-from avatar_server.skeleton import BodyDimensions, build_skeleton
+from avatar_server.skeleton import BodyDimensions, build_skeleton, forward_kinematics
 from avatar_server.solvers import make_solver
 from avatar_server.solvers.arms import ArmGeometry, elevation_azimuth
 from avatar_server.solvers.legs import KneelParams
 from avatar_server.solvers.paper import PaperSolver, hold_invalid
 from avatar_server.solvers.pose import Posture
+from avatar_server.solvers.spine import SpineGeometry, solve_spine_paper
 from avatar_server.transforms import axis_rotation
 
 FINGERS_AND_TOES = ("carpometacarpal", "metacarpophalangeal", "interphalangeal")
@@ -75,6 +76,43 @@ def test_wrist_reaches_reachable_targets_and_hand_takes_sensor_orientation(body)
         norms = np.linalg.norm(to_target, axis=-1) * np.linalg.norm(to_wrist, axis=-1)
         cos = np.sum(to_target * to_wrist, -1) / norms
         assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 0.5
+
+
+def test_an_evenly_bent_spine_that_falls_short_straightens_and_turns_at_vl5(body):
+    skel, _ = body
+    geom = SpineGeometry(skel)
+    n = 400
+    eye = np.broadcast_to(np.eye(3), (n, 3, 3))
+    vl5 = skel.rest_positions_m[skel.index("vl5")] - skel.rest_positions_m[0]
+    rest_chord = skel.rest_positions_m[skel.index("skullbase")] - skel.rest_positions_m[skel.index("vl5")]
+    dist = np.linspace(0.85, 1.02, n) * np.linalg.norm(rest_chord)  # ever farther from vl5
+    lt, sb = geom.lt_index, geom.skullbase
+
+    def solve(target, reach):
+        local = np.broadcast_to(np.eye(3), (n, skel.n_joints, 3, 3)).copy()
+        solve_spine_paper(geom, eye, np.zeros((n, 3)), eye, target, local, reach=reach)
+        world = forward_kinematics(skel, local, np.zeros((n, 3)))[1]
+        return local, np.linalg.norm(world[:, sb] - target, axis=-1), np.linalg.norm(world[:, sb] - vl5, axis=-1)
+
+    not_short = []
+    for bow_deg in (30.0, 70.0):  # the head this far forward of the rest chord
+        bow = axis_rotation("x", np.radians(bow_deg)) @ rest_chord
+        target = vl5 + dist[:, None] * bow / np.linalg.norm(bow)
+        local, err, _ = solve(target, True)
+        paper_local, paper_err, paper_chord = solve(target, False)
+        within = dist < 0.99 * np.linalg.norm(rest_chord)  # nearer than the straightest chain
+        short = paper_chord < dist - 1e-6
+        if bow_deg == 70.0:  # the even bend alone falls short by 12 to 22 cm
+            assert short.all() and paper_err.min() > 0.1
+        assert err[within & short].max() < 1e-3  # straightened, it reaches
+        assert (err <= paper_err + 1e-9).all()
+        # vl4..vt1 keep one rotation between them; vl5 adds the turn; where the even bend
+        # is not short (the 30-degree bow's nearest targets: too long) it is the paper's
+        assert np.abs(local[:, lt[2:]] - local[:, lt[1:2]]).max() < 1e-12
+        assert np.abs(local[~short][:, lt] - paper_local[~short][:, lt]).max(initial=0.0) < 1e-12
+        assert rotation_steps_deg(local)[:, lt].max() < 1.0  # no jump where it first falls short
+        not_short.append(int((~short).sum()))
+    assert not_short[0] > 20 and not_short[1] == 0
 
 
 def test_a_clavicle_turns_only_for_hands_beyond_the_straight_arm(body):

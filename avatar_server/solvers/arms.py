@@ -24,8 +24,8 @@ from functools import cached_property
 import numpy as np
 
 from ..skeleton import Skeleton
-from ..transforms import axis_rotation, matrix_from_rotvec, normalize, rotation_between
-from .chains import bone_end, hinge, hinge_angle_for_reach
+from ..transforms import axis_rotation, cross, matrix_from_rotvec, norm, normalize, rotation_between
+from .chains import bone_end, hinge, hinge_angle_for_reach, smooth_ramp
 
 ELBOW_SIGN = -1.0  # elbow flexion is a negative rotation about +X (forearm swings to +Z)
 PAPER_SWIVEL_RAD = np.radians(45.0)
@@ -107,9 +107,10 @@ def shoulder_position(geom: ArmGeometry, vt1_rot: np.ndarray, vt1_pos: np.ndarra
 
 
 def clavicle_for_reach(geom: ArmGeometry, wrist_in_vt1: np.ndarray, max_rad: float,
-                       soft_rad: float = CLAVICLE_SOFT_RAD) -> np.ndarray:
+                       soft_rad: float = CLAVICLE_SOFT_RAD) -> np.ndarray | None:
     """Sternoclavicular local rotations (B, 3, 3) that bring the shoulder towards a wrist
-    target the straight arm cannot reach from the rest clavicle; identity while it can.
+    target the straight arm cannot reach from the rest clavicle; identity while it can
+    (None when every target is in reach).
 
     wrist_in_vt1: (B, 3) targets in vt1's frame (m). The clavicle turns about the axis
     (clavicle x shoulder-to-target) that moves the shoulder most directly towards the
@@ -121,7 +122,11 @@ def clavicle_for_reach(geom: ArmGeometry, wrist_in_vt1: np.ndarray, max_rad: flo
     sc, ac, sh = geom.clavicle_offsets
     v = np.broadcast_to(ac + sh, wrist_in_vt1.shape)  # sternoclavicular -> shoulder at rest
     p = wrist_in_vt1 - sc
-    n = normalize(p - v)
+    to_target = p - v
+    dist = norm(to_target)
+    if (dist <= geom.length).all():
+        return None
+    n = to_target / np.maximum(dist, 1e-12)[:, None]
     vv = np.sum(v * v, axis=-1)
     vn, pv, pn, pp = (np.sum(a * b, axis=-1) for a, b in ((v, n), (p, v), (p, n), (p, p)))
     lever = np.sqrt(np.maximum(vv - vn * vn, 0.0))  # |v x n|
@@ -129,18 +134,11 @@ def clavicle_for_reach(geom: ArmGeometry, wrist_in_vt1: np.ndarray, max_rad: flo
     b_sin = 2.0 * (vv * pn - vn * pv) / np.maximum(lever, 1e-12)
     c = pp + vv - geom.length**2
     need = np.arctan2(b_sin, a_cos) - np.arccos(np.clip(c / np.maximum(np.hypot(a_cos, b_sin), 1e-12), -1.0, 1.0))
-    turn = max_rad - _ramp(max_rad - _ramp(need, soft_rad), soft_rad)
+    turn = max_rad - smooth_ramp(max_rad - smooth_ramp(need, soft_rad), soft_rad)
     f = np.clip((lever / np.sqrt(vv) - 0.05) / 0.15, 0.0, 1.0)
     turn = turn * f * f * (3.0 - 2.0 * f)
-    axis = np.cross(v, n) / np.maximum(lever, 1e-12)[:, None]
+    axis = cross(v, n) / np.maximum(lever, 1e-12)[:, None]
     return matrix_from_rotvec(axis * turn[:, None])
-
-
-def _ramp(x: np.ndarray, soft: float) -> np.ndarray:
-    """max(x, 0) with its corner rounded over [0, soft]: exactly 0 for x <= 0 and x for
-    x >= soft, 2 x^2 / soft - x^3 / soft^2 between (C1)."""
-    x = np.maximum(x, 0.0)
-    return np.where(x < soft, x * x * (2.0 - x / soft) / soft, x)
 
 
 def elevation_azimuth(geom: ArmGeometry, w: np.ndarray) -> np.ndarray:

@@ -61,3 +61,11 @@ def bone_end(upper: np.ndarray, lower: np.ndarray, angle: np.ndarray, sign: floa
 
 def unit(v: np.ndarray) -> np.ndarray:
     return normalize(v)
+
+
+def smooth_ramp(x: np.ndarray, soft: float) -> np.ndarray:
+    """max(x, 0) with its corner rounded over [0, soft]: exactly 0 for x <= 0 and x for
+    x >= soft, 2 x^2 / soft - x^3 / soft^2 between (C1). ``m - smooth_ramp(m - x, soft)``
+    is a soft min(x, m), exact below m - soft."""
+    x = np.maximum(x, 0.0)
+    return np.where(x < soft, x * x * (2.0 - x / soft) / soft, x)

@@ -1,6 +1,7 @@
 """``--solver paper``: the original avatar driver, as the paper describes it.
 
-Root from the pelvis sensor; head and spine by an even spread; arms by two-bone
+Root from the pelvis sensor; head and spine by an even spread (straightened, and
+turned at vl5, where it falls short of the head); arms by two-bone
 IK with elevation/azimuth and a constant 45-degree elbow swivel (a clavicle turns
 only for a hand beyond the straight arm); legs by the natural stance and the
 kneeling state machine, whose pins follow a user who moves about on their knees;
@@ -38,6 +39,7 @@ class PaperSolver:
     floor_y_m: float = 0.0
     kneel: KneelParams = field(default_factory=KneelParams)
     reach_clavicle_deg: float = 45.0  # how far a clavicle may turn to reach a hand beyond the arm (0: at rest)
+    spine_reach: bool = True  # straighten an evenly bent spine that falls short of the head (False: as it falls)
     name: str = "paper"
 
     def __post_init__(self) -> None:
@@ -76,14 +78,15 @@ class PaperSolver:
         root_rot = seg_rot[:, Role.PELVIS]
         local[:, 0] = root_rot
         vt1_rot, vt1_pos = solve_spine_paper(
-            self.spine, root_rot, pose.root_pos_m, seg_rot[:, Role.HEAD], seg_pos[:, Role.HEAD], local
-        )
+            self.spine, root_rot, pose.root_pos_m, seg_rot[:, Role.HEAD], seg_pos[:, Role.HEAD], local,
+            reach=self.spine_reach)
         for k, (arm, role) in enumerate(zip(self.arms, (Role.LEFT_HAND, Role.RIGHT_HAND), strict=True)):
             clavicle = None
             if self.reach_clavicle_deg:
                 wrist = np.einsum("bji,bj->bi", vt1_rot, seg_pos[:, role] - vt1_pos)
                 clavicle = clavicle_for_reach(arm, wrist, np.radians(self.reach_clavicle_deg))
-                local[:, arm.joints[0]] = clavicle
+                if clavicle is not None:
+                    local[:, arm.joints[0]] = clavicle
             sh_pos, parent_rot = shoulder_position(arm, vt1_rot, vt1_pos, clavicle)
             pose.reached[:, k] = solve_arm_paper(arm, parent_rot, sh_pos, seg_pos[:, role], seg_rot[:, role], local)
         solve_both_hands(self.hands, frames.grip, local)

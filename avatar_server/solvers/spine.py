@@ -9,6 +9,11 @@ rotation; its bend is chosen so the chain's end, the skull base, lies on the
 line from vl5 to where the head sensor puts the skull base. The cervical joints
 stay at rest, as in the paper's figure; the skull base joint takes what is left
 so the head has exactly the sensor's orientation.
+
+An even bend curls the chain, so its chord can be shorter than the distance to
+the target (a bow, a crouch): there the bend is straightened until the chord is
+long enough and vl5 turns the chain back onto its direction
+(:func:`_reach_further`).
 """
 
 from __future__ import annotations
@@ -21,10 +26,17 @@ import numpy as np
 
 from ..skeleton import Skeleton
 from ..transforms import cross, matrix_from_rotvec, norm, normalize, swing_twist
+from .chains import smooth_ramp
 
 LUMBAR_THORACIC = ("vl5", "vl4", "vl3", "vl2", "vl1") + tuple(f"vt{i}" for i in range(12, 0, -1))
 CERVICAL = ("vc7", "vc6", "vc5", "vc4", "vc3", "vc2", "vc1")
 SPINE_ITERATIONS = 4
+REACH_STEPS = 5
+REACH_TOLERANCE_M = 1e-7  # a chain this little short is left as it is
+REACH_SOFT_M = 0.002  # the sought chord length stays about this far below the longest
+REACH_SLOPE_M = (0.002, 0.006)  # c'(1), m of chord per unit of s: no lengthening below, all of it above
+REACH_DS = 1e-4  # the finite difference for c'(1)
+_BEND_AXES = np.array([1.0, 0.0, 1.0])  # a rotation vector's bend part; +Y is the twist
 
 
 class SpineJoints:
@@ -188,8 +200,13 @@ def solve_spine_paper(
     head_rot: np.ndarray,
     skullbase_target: np.ndarray,
     local_rot: np.ndarray,
+    reach: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Fill ``local_rot`` (B, J, 3, 3) for vl5..vt1, vc7..vc1 and skullbase.
+
+    ``reach``: where the evenly bent chain falls short of the skull base's target, its bend
+    is straightened until it is long enough and vl5 turns it onto the target
+    (:func:`_reach_further`); False leaves it short, as the paper's even spread alone.
 
     Returns the world rotation (B, 3, 3) and position (B, 3) of vt1, where the
     clavicles hang.
@@ -212,13 +229,90 @@ def solve_spine_paper(
         delta = turn_between(c, target)
         rv[:, [0, 2]] += delta[:, [0, 2]] / geom.gain
 
+    base = None
+    if reach:
+        rv, base = _reach_further(geom, rv, target)
     m = matrix_from_rotvec(rv[:, None, :] * _ENDS)  # one segment's rotation, and all 17 (vt1's)
     local_rot[:, geom.lt_index] = m[:, :1]
     local_rot[:, geom.cervical_index] = np.eye(3)
-    vt1_rot = root_rot @ m[:, 1]
+    vt1_rel = m[:, 1]
+    if base is not None:  # vl5 turns the whole chain by it
+        local_rot[:, geom.lt_index[0]] = base @ m[:, 0]
+        vt1_rel = base @ vt1_rel
+    vt1_rot = root_rot @ vt1_rel
     # cervical joints are identity, so vc1's world rotation is vt1's
     local_rot[:, geom.skullbase] = np.swapaxes(vt1_rot, -1, -2) @ head_rot
     v = np.matmul(shared_axis_coefficients(norm(rv)[:, None], _MULTIPLIERS_TO_VT1), geom.lever_offsets[:-1])
-    vt1_in_root = geom.vl5_offset + shared_axis_sums(rv, v[:, 0], geom.lever_sum_to_vt1)
-    vt1_pos = root_pos + np.einsum("bij,bj->bi", root_rot, vt1_in_root)
+    to_vt1 = shared_axis_sums(rv, v[:, 0], geom.lever_sum_to_vt1)
+    if base is not None:
+        to_vt1 = np.einsum("bij,bj->bi", base, to_vt1)
+    vt1_pos = root_pos + np.einsum("bij,bj->bi", root_rot, geom.vl5_offset + to_vt1)
     return vt1_rot, vt1_pos
+
+
+def _reach_further(geom: SpineGeometry, rv: np.ndarray, target: np.ndarray,
+                   steps: int = REACH_STEPS) -> tuple[np.ndarray, np.ndarray | None]:
+    """Where the evenly bent chain falls short of its target (its chord is shorter than
+    the target's distance from vl5): the even bend scaled by s <= 1, towards a straighter
+    and so longer chain, and the turn (B, 3, 3) at vl5 that then points the chord where the
+    even bend pointed it (at the target); the twist stays spread as it was. Elsewhere (and
+    if no avatar falls short) rv as given and None (no turn).
+
+    The chord's length c(s) is largest at the straightest chain s_max (the rest spine is
+    curved, so that need not be s = 0; taken from the parabola through s = 0, 1/2, 1) and
+    falls from there to s = 1. The length sought is the target's distance, softly capped
+    ``REACH_SOFT_M`` below c(s_max) (near the top s would run away), and s is the one root
+    on [s_max, 1] (regula falsi, the Illinois variant, ``steps`` evaluations). Where
+    straightening buys little length (c'(1) under ``REACH_SLOPE_M``: the chain near its
+    straightest) the length sought fades back to the chord's own, so the trunk never swings
+    for a millimetre. Continuous in the inputs: s = 1 and no turn where the chain is not
+    short (tested across the onset).
+    """
+    want = norm(target)
+    have_chord = chord(geom, rv)
+    have = norm(have_chord)
+    short = have < want - REACH_TOLERANCE_M
+    if not short.any():
+        return rv, None
+    bend = rv * _BEND_AXES
+    twist = rv - bend
+
+    def length(s: np.ndarray) -> np.ndarray:
+        return norm(chord(geom, twist + s[..., None] * bend))
+
+    b = len(rv)
+    # three lengths in one call: at s = 0, 1/2 and 1 - REACH_DS
+    probe = np.repeat(np.array([0.0, 0.5, 1.0 - REACH_DS]), b)
+    c0, ch, c_ds = norm(chord(geom, np.tile(twist, (3, 1)) + probe[:, None] * np.tile(bend, (3, 1)))).reshape(3, b)
+    gain = (c_ds - have) / REACH_DS  # length bought per unit of s given up
+    lo_m, hi_m = REACH_SLOPE_M
+    w = np.clip((gain - lo_m) / (hi_m - lo_m), 0.0, 1.0)
+    w = w * w * (3.0 - 2.0 * w)
+    curve = 2.0 * (c0 + have - 2.0 * ch)  # c ~ c0 + slope s + curve s^2
+    slope = have - c0 - curve
+    concave = curve < 0.0  # the parabola's highest point on [0, 1], continuous in the three lengths
+    s_max = np.where(concave, np.clip(-slope / np.where(concave, 2.0 * curve, -1.0), 0.0, 1.0),
+                     np.where(c0 >= have, 0.0, 1.0))
+    longest = length(s_max)
+    s_max = np.where(longest > have, s_max, 1.0)  # (no longer chain on [0, 1] than the even bend's)
+    longest = np.maximum(longest, have)
+    sought = have + w * (want - have)
+    # softly kept a REACH_SOFT_M below the longest chord (where s would run away)
+    sought = np.maximum(have, sought - smooth_ramp(sought - (longest - REACH_SOFT_M), REACH_SOFT_M))
+    lo, g_lo = s_max, longest - sought  # g(s) = c(s) - sought: g_lo >= 0 >= g_hi
+    hi, g_hi = np.ones(b), have - sought
+    side = np.zeros(b)  # which end the last step moved: +1 lo, -1 hi
+    for _ in range(steps):
+        s = lo - g_lo * (hi - lo) / np.where(g_hi < g_lo, g_hi - g_lo, -1.0)
+        g = length(s) - sought
+        up = g > 0.0
+        g_hi = np.where(up & (side > 0), 0.5 * g_hi, g_hi)  # Illinois: halve the end that stayed twice
+        g_lo = np.where(~up & (side < 0), 0.5 * g_lo, g_lo)
+        lo, g_lo = np.where(up, s, lo), np.where(up, g, g_lo)
+        hi, g_hi = np.where(up, hi, s), np.where(up, g_hi, g)
+        side = np.where(up, 1.0, -1.0)
+    scale = np.where(short, np.where(np.abs(g_lo) < np.abs(g_hi), lo, hi), 1.0)
+    new = twist + scale[:, None] * bend
+    # back onto the even bend's own chord direction (so s = 1 is no turn at all)
+    turn = turn_between(chord(geom, new), have_chord) * short[:, None]
+    return new, matrix_from_rotvec(turn)
