@@ -374,6 +374,22 @@ def test_grip_curls_the_fingers(body):
     assert np.allclose(world[1, r_tip], world[0, r_tip])
 
 
+def test_paper_as_written_leaves_out_the_fixes(body):
+    """The paper's method exactly: the hand beyond the straight arm is pointed at, not
+    reached with a clavicle; the kneeling pins hold while the user shuffles away."""
+    skel, mounts = body
+    n = 60
+    seg_rot, seg_pos = _rest_segments(skel, mounts, n)
+    sh = skel.rest_positions_m[skel.index("l_shoulder")]
+    seg_pos[:, Role.LEFT_HAND] = sh + 1.1 * ArmGeometry(skel, "l").length * np.array([0.6, 0.0, 0.8])
+    frames = frames_from_segments(mounts, seg_rot, seg_pos)
+    written = make_solver("paper-as-written", skel, mounts)
+    assert isinstance(written, PaperSolver) and written.kneel.follow_m == np.inf
+    sc = skel.index("l_sternoclavicular")
+    assert np.abs(written.solve_sequence(frames).local_rot[:, sc] - np.eye(3)).max() == 0.0
+    assert np.abs(PaperSolver(skel, mounts).solve_sequence(frames).local_rot[:, sc] - np.eye(3)).max() > 0.1
+
+
 def test_make_solver_rejects_unknown_names(body):
     skel, mounts = body
     with pytest.raises(ValueError, match="unknown solver 'nope'"):

@@ -56,6 +56,7 @@ class KneelParams:
     knee_contact_m: float = 0.05  # knee joint centre height above the floor when the knee is down
     ground_exit_m: float = 0.04  # the hips must rise this much above their knee-down height to leave
     follow_m: float = 0.02  # how far the recomputed root may drift from the sensor's, horizontally
+    thigh_to_hip_height: bool = True  # on the ground, a4 also from the sensor's hip height (False: arcsin(K/u))
 
 
 @dataclass(frozen=True)
@@ -284,7 +285,7 @@ def solve_knee_bending(geom: LegGeometry, state: LegState, root_rot: np.ndarray,
 
 
 def solve_knee_on_ground(geom: LegGeometry, state: LegState, root_rot: np.ndarray, root_pos: np.ndarray,
-                         floor_y: float) -> LegSolution:
+                         floor_y: float, params: KneelParams = KneelParams()) -> LegSolution:
     """Lower legs frozen; the thighs turn about the knees by a4.
 
     The paper's a4 = arcsin(K/u), K the pelvis sensor's horizontal displacement since
@@ -300,8 +301,11 @@ def solve_knee_on_ground(geom: LegGeometry, state: LegState, root_rot: np.ndarra
     hip_y = root_pos[:, None, 1] + np.einsum("bj,kj->bk", root_rot[:, 1], geom.hip_in_root)  # the sensor's hips
     contact = -np.einsum("bkij,kj->bki", state.thigh_on_entry, geom.thigh)  # knee -> hip on contact
     k_contact = np.sum(contact * fwd[:, None], axis=-1)
-    a4 = (np.arctan2(k_contact + k_disp[:, None], hip_y - state.knee_fixed[..., 1])
-          - np.arctan2(k_contact, contact[..., 1]))  # (B, 2)
+    if params.thigh_to_hip_height:
+        a4 = (np.arctan2(k_contact + k_disp[:, None], hip_y - state.knee_fixed[..., 1])
+              - np.arctan2(k_contact, contact[..., 1]))  # (B, 2)
+    else:  # as the paper writes it
+        a4 = np.arcsin(np.clip(k_disp[:, None] / np.linalg.norm(geom.thigh, axis=-1), -1.0, 1.0))
     turn = head[:, None] @ axis_rotation("x", a4) @ np.swapaxes(head, -1, -2)[:, None]
     thigh_rot = turn @ state.thigh_on_entry
     knee = state.knee_fixed
@@ -407,7 +411,7 @@ class PaperLegs:
                 self._touch(down, bend, down, root_pos, hip_h)
             sol = _select(st.posture == Posture.KNEE_BENDING, bend, sol)
         if np.any(st.posture == Posture.KNEE_ON_GROUND):
-            ground = solve_knee_on_ground(g, st, root_rot, root_pos, floor_y)
+            ground = solve_knee_on_ground(g, st, root_rot, root_pos, floor_y, p)
             sol = _select(st.posture == Posture.KNEE_ON_GROUND, ground, sol)
         if np.isfinite(p.follow_m) and np.any(st.posture != Posture.STANDING):
             shift = _follow_shift(sol.root_pos - root_pos, p.follow_m)

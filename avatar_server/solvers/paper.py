@@ -113,3 +113,12 @@ class PaperSolver:
         self._write_legs(pose, sol, posture)
         self._upper_body(pose, frames, seg_rot, seg_pos)
         return pose
+
+
+def paper_as_written(skeleton: Skeleton, mounts: dict[Role, Mount], floor_y_m: float = 0.0) -> PaperSolver:
+    """``--solver paper-as-written``: the paper's driver without this project's fixes for the
+    gaps the paper names (docs/solvers.md): the pins hold wherever the user moves on their
+    knees, the thigh turns by arcsin(K/u) alone, the clavicles stay at rest and the evenly
+    bent spine stays short where it falls short."""
+    return PaperSolver(skeleton, mounts, floor_y_m, KneelParams(follow_m=float("inf"), thigh_to_hip_height=False),
+                       reach_clavicle_deg=0.0, spine_reach=False, name="paper-as-written")
