@@ -308,7 +308,7 @@ def solve_knee_on_ground(geom: LegGeometry, state: LegState, root_rot: np.ndarra
         a4 = np.arcsin(np.clip(k_disp[:, None] / np.linalg.norm(geom.thigh, axis=-1), -1.0, 1.0))
     turn = head[:, None] @ axis_rotation("x", a4) @ np.swapaxes(head, -1, -2)[:, None]
     thigh_rot = turn @ state.thigh_on_entry
-    knee = state.knee_fixed
+    knee = state.knee_fixed.copy()
     hip = knee - np.einsum("bkij,kj->bki", thigh_rot, geom.thigh)
     local = _locals_from_world(root_rot, thigh_rot, state.lower_fixed, head)
     new_root = (hip - np.einsum("bij,kj->bki", root_rot, geom.hip_in_root)).mean(axis=1)
@@ -393,12 +393,15 @@ class PaperLegs:
         st, p, g = self.state, self.params, self.geom
         hip_h = self._hip_height(root_rot, root_pos, floor_y)
         ratio = hip_h / g.standing_hip_height
-        standing = solve_standing(g, root_rot, root_pos, floor_y)
         start = st.posture.copy()
         enter = (start == Posture.STANDING) & (ratio < p.bend_enter)
+        leave = (start == Posture.KNEE_BENDING) & (ratio > p.bend_exit)
+        standing = None  # (not needed when every avatar kneels on through this tick)
+        if (leave | (start == Posture.STANDING)).any():
+            standing = solve_standing(g, root_rot, root_pos, floor_y)
         if np.any(enter):
             self._pin(enter, standing, enter, root_rot, hip_h)
-        st.posture[(start == Posture.KNEE_BENDING) & (ratio > p.bend_exit)] = Posture.STANDING
+        st.posture[leave] = Posture.STANDING
         up = (start == Posture.KNEE_ON_GROUND) & (hip_h > st.hip_height_on_entry + p.ground_exit_m)
         st.posture[up] = Posture.KNEE_BENDING
 
@@ -409,10 +412,10 @@ class PaperLegs:
             down = (st.posture == Posture.KNEE_BENDING) & (knee_h < p.knee_contact_m + CONTACT_TOLERANCE_M)
             if np.any(down):
                 self._touch(down, bend, down, root_pos, hip_h)
-            sol = _select(st.posture == Posture.KNEE_BENDING, bend, sol)
+            sol = bend if sol is None else _select(st.posture == Posture.KNEE_BENDING, bend, sol)
         if np.any(st.posture == Posture.KNEE_ON_GROUND):
             ground = solve_knee_on_ground(g, st, root_rot, root_pos, floor_y, p)
-            sol = _select(st.posture == Posture.KNEE_ON_GROUND, ground, sol)
+            sol = ground if sol is None else _select(st.posture == Posture.KNEE_ON_GROUND, ground, sol)
         if np.isfinite(p.follow_m) and np.any(st.posture != Posture.STANDING):
             shift = _follow_shift(sol.root_pos - root_pos, p.follow_m)
             shift[st.posture == Posture.STANDING] = 0.0
