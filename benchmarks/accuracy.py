@@ -65,11 +65,12 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print("mean MPJPE (cm) per kind of motion")
     kinds = sorted({r.notes for r in reports})
-    print(f"{'solver':<10}" + "".join(f"{k:>14}" for k in kinds) + f"{'all':>10}")
+    wide = max(10, *(len(s) + 1 for s in solvers))
+    print(f"{'solver':<{wide}}" + "".join(f"{k:>14}" for k in kinds) + f"{'all':>10}")
     for solver in solvers:
         rs = [r for r in reports if r.solver == solver]
         cells = [np.mean([r.mpjpe_cm for r in rs if r.notes == k]) for k in kinds]
-        print(f"{solver:<10}" + "".join(f"{c:14.2f}" for c in cells) + f"{np.mean([r.mpjpe_cm for r in rs]):10.2f}")
+        print(f"{solver:<{wide}}" + "".join(f"{c:14.2f}" for c in cells) + f"{np.mean([r.mpjpe_cm for r in rs]):10.2f}")
     print()
     print("per solver: jitter solved / true (m/s^3), foot skating (cm/s), solve time (ms per frame)")
     for solver in solvers:
@@ -77,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         def mean(field: str, rs: list = rs) -> float:
             return float(np.mean([getattr(r, field) for r in rs]))
 
-        print(f"{solver:<10} jitter {mean('jitter_solved_m_s3'):8.1f} / {mean('jitter_true_m_s3'):8.1f}"
+        print(f"{solver:<{wide}} jitter {mean('jitter_solved_m_s3'):8.1f} / {mean('jitter_true_m_s3'):8.1f}"
               f"   skating {mean('foot_skating_cm_s'):6.1f}   solve {mean('solve_ms_per_frame'):.3f} ms/frame")
     if args.json:
         Path(args.json).write_text(json.dumps([r.to_json_dict() for r in reports], indent=1))
