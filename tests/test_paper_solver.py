@@ -308,7 +308,37 @@ def test_on_the_ground_the_thighs_turn_by_the_papers_angle_and_sink_with_the_hip
     sensor_hip_y = hip[1] - down
     paper_hip_y = knee[1] + u * np.cos(phi0 + np.arcsin(-back / u))
     ours = abs(world[skel.index("l_hip")][1] - sensor_hip_y)
-    assert ours < 0.7 * abs(paper_hip_y - sensor_hip_y)
+    assert ours < 0.3 * abs(paper_hip_y - sensor_hip_y)
+
+
+def test_a_user_who_sits_back_on_their_heels_takes_the_avatars_hips_down(body):
+    skel, mounts = body
+    seg_rot, seg_pos = _rest_segments(skel, mounts, 1)
+    solvers = {"paper": PaperSolver(skel, mounts), "as written": make_solver("paper-as-written", skel, mounts)}
+
+    def tick(solver, drop):
+        pos = seg_pos.copy()
+        pos[:, :, 1] -= drop
+        frames = frames_from_segments(mounts, seg_rot, pos)
+        pose = solver.solve(frames)
+        return pose, pose.root_pos_m[0] - segment_frames(frames, mounts)[1][0, Role.PELVIS]
+
+    for name, solver in solvers.items():
+        for drop in np.linspace(0.0, 0.6, 600):  # down until a knee is on the ground
+            pose, _ = tick(solver, drop)
+            if pose.posture[0] == Posture.KNEE_ON_GROUND:
+                break
+        steps, last = [], pose.local_rot[0]
+        for sink in np.linspace(0.0, 0.2, 201):  # then 20 cm straight down, onto the heels
+            pose, drift = tick(solver, drop + sink)
+            assert pose.posture[0] == Posture.KNEE_ON_GROUND
+            steps.append(rotation_steps_deg(np.stack([last, pose.local_rot[0]]))[0].max())
+            last = pose.local_rot[0]
+        if name == "paper":  # the thighs lean back, the knees slide forward: hips with the user's
+            assert abs(drift[1]) < 0.02 and np.hypot(drift[0], drift[2]) < 0.02 + 1e-9
+            assert max(steps) < 3.0  # (1 mm steps: 1.6 degrees at most, as the hips first sink below upright thighs)
+        else:  # the paper's thighs stay upright: the avatar kneels on, 20 cm above its user
+            assert drift[1] > 0.15
 
 
 def test_sequence_solve_equals_tick_by_tick(body):

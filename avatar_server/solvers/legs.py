@@ -36,6 +36,7 @@ from .chains import aim, bone_end, hinge, hinge_angle_for_reach
 from .pose import Posture
 
 CONTACT_TOLERANCE_M = 0.005
+SIT_BACK_SOFT_M = 0.03
 KNEE_SIGN = 1.0  # knee flexion is a positive rotation about +X (shank swings to -Z)
 X_AXIS = np.array([1.0, 0.0, 0.0])
 Z_AXIS = np.array([0.0, 0.0, 1.0])
@@ -291,9 +292,9 @@ def solve_knee_on_ground(geom: LegGeometry, state: LegState, root_rot: np.ndarra
     The paper's a4 = arcsin(K/u), K the pelvis sensor's horizontal displacement since
     contact, is the turn of a thigh whose hip moves on its circle about the knee. We
     take a4 as the turn, seen from the side, from the hip on contact towards the point K
-    ahead of it at the sensor's hip height: the same angle on that circle; off it, as
-    when the user sits back towards the heels, the thigh leans further and the hips come
-    down nearer the sensor's.
+    ahead of it at the sensor's hip height: the same angle on that circle; inside it, as
+    when the user sits back towards the heels, the thigh leans onto the circle at that
+    height (:func:`_sit_back`) and the following slides the knees after the hips.
     """
     head = _heading(state.heading_pin)
     fwd = head[..., 2]
@@ -302,8 +303,10 @@ def solve_knee_on_ground(geom: LegGeometry, state: LegState, root_rot: np.ndarra
     contact = -np.einsum("bkij,kj->bki", state.thigh_on_entry, geom.thigh)  # knee -> hip on contact
     k_contact = np.sum(contact * fwd[:, None], axis=-1)
     if params.thigh_to_hip_height:
-        a4 = (np.arctan2(k_contact + k_disp[:, None], hip_y - state.knee_fixed[..., 1])
-              - np.arctan2(k_contact, contact[..., 1]))  # (B, 2)
+        ahead = k_contact + k_disp[:, None]  # where the hip is ahead of the knee, from K
+        height = hip_y - state.knee_fixed[..., 1]  # ... and above it, from the sensor
+        ahead = _sit_back(ahead, height, np.hypot(k_contact, contact[..., 1]))
+        a4 = np.arctan2(ahead, height) - np.arctan2(k_contact, contact[..., 1])  # (B, 2)
     else:  # as the paper writes it
         a4 = np.arcsin(np.clip(k_disp[:, None] / np.linalg.norm(geom.thigh, axis=-1), -1.0, 1.0))
     turn = head[:, None] @ axis_rotation("x", a4) @ np.swapaxes(head, -1, -2)[:, None]
@@ -313,6 +316,21 @@ def solve_knee_on_ground(geom: LegGeometry, state: LegState, root_rot: np.ndarra
     local = _locals_from_world(root_rot, thigh_rot, state.lower_fixed, head)
     new_root = (hip - np.einsum("bij,kj->bki", root_rot, geom.hip_in_root)).mean(axis=1)
     return LegSolution(local, new_root, state.ball_pin.copy(), knee, thigh_rot, state.lower_fixed.copy(), hip)
+
+
+def _sit_back(ahead: np.ndarray, height: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """The hip's offset ahead of its knee (m, seen from the side) for a sensor's hip
+    ``ahead`` and ``height`` above the knee, inside the thigh's circle of ``radius`` about it:
+    the thigh cannot reach down there from where it points, so the hips sit back onto the
+    circle at that height (people lower their hips onto their heels), or, for hips well
+    ahead of the knee, forward onto it; a point on or outside the circle is kept. The circle's
+    half-width at that height, sqrt(radius^2 - height^2), is softened by SIT_BACK_SOFT_M
+    where it opens (no infinite speed as the hips first sink below an upright thigh)."""
+    e = SIT_BACK_SOFT_M
+    half = np.sqrt(np.maximum(radius * radius - height * height, 0.0) + e * e) - e
+    w = np.clip(ahead / np.maximum(half, 1e-12), 0.0, 1.0)
+    w = w * w * (3.0 - 2.0 * w)  # 0 at the knee or behind it, 1 from the circle's front on
+    return np.where(ahead <= 0.0, np.minimum(ahead, -half), np.where(ahead >= half, ahead, w * ahead - (1 - w) * half))
 
 
 def _follow_shift(drift: np.ndarray, radius: float) -> np.ndarray:
