@@ -25,7 +25,7 @@ import numpy as np
 
 from ..skeleton import Skeleton
 from ..transforms import axis_rotation, cross, matrix_from_rotvec, norm, normalize, rotation_between
-from .chains import bone_end, hinge, hinge_angle_for_reach, smooth_ramp
+from .chains import bone_end, hinge, hinge_angle_for_reach, reach_turn, smooth_ramp, smoothstep
 
 ELBOW_SIGN = -1.0  # elbow flexion is a negative rotation about +X (forearm swings to +Z)
 PAPER_SWIVEL_RAD = np.radians(45.0)
@@ -129,14 +129,9 @@ def clavicle_for_reach(geom: ArmGeometry, wrist_in_vt1: np.ndarray, max_rad: flo
     n = to_target / np.maximum(dist, 1e-12)[:, None]
     vv = np.sum(v * v, axis=-1)
     vn, pv, pn, pp = (np.sum(a * b, axis=-1) for a, b in ((v, n), (p, v), (p, n), (p, p)))
-    lever = np.sqrt(np.maximum(vv - vn * vn, 0.0))  # |v x n|
-    a_cos = 2.0 * pv  # |p - v cos t - (a x v) sin t|^2 = length^2, a = v x n / lever
-    b_sin = 2.0 * (vv * pn - vn * pv) / np.maximum(lever, 1e-12)
-    c = pp + vv - geom.length**2
-    need = np.arctan2(b_sin, a_cos) - np.arccos(np.clip(c / np.maximum(np.hypot(a_cos, b_sin), 1e-12), -1.0, 1.0))
+    need, lever = reach_turn(vv, vn, pv, pn, pp, geom.length)
     turn = max_rad - smooth_ramp(max_rad - smooth_ramp(need, soft_rad), soft_rad)
-    f = np.clip((lever / np.sqrt(vv) - 0.05) / 0.15, 0.0, 1.0)
-    turn = turn * f * f * (3.0 - 2.0 * f)
+    turn = turn * smoothstep(lever / np.sqrt(vv), 0.05, 0.2)
     axis = cross(v, n) / np.maximum(lever, 1e-12)[:, None]
     return matrix_from_rotvec(axis * turn[:, None])
 

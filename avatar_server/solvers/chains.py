@@ -69,3 +69,25 @@ def smooth_ramp(x: np.ndarray, soft: float) -> np.ndarray:
     is a soft min(x, m), exact below m - soft."""
     x = np.maximum(x, 0.0)
     return np.where(x < soft, x * x * (2.0 - x / soft) / soft, x)
+
+
+def smoothstep(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """0 below lo, 1 above hi, 3t^2 - 2t^3 between (t = (x - lo) / (hi - lo))."""
+    t = np.minimum(np.maximum((np.asarray(x) - lo) / (hi - lo), 0.0), 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def reach_turn(vv: np.ndarray, vn: np.ndarray, pv: np.ndarray, pn: np.ndarray, pp: np.ndarray,
+               reach_m: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+    """How far (rad) a lever v must turn about v x n, the axis that moves its end most
+    directly along the unit n, to put a target p (both from the lever's pivot) at
+    ``reach_m`` from its end: the lever's circle against the sphere about the target,
+    A cos t + B sin t = C. Given the dot products v.v, v.n, p.v, p.n, p.p; returns that
+    angle (negative where the target is already nearer) and |v x n| (the axis' length,
+    0 where v points along n). A clavicle's turn for a hand beyond the arm."""
+    lever = np.sqrt(np.maximum(vv - vn * vn, 0.0))  # |v x n| = |v| sin(angle to n)
+    a_cos = 2.0 * pv  # the end at angle t: |p - v cos t - (a x v) sin t|^2 = reach^2
+    b_sin = 2.0 * (vv * pn - vn * pv) / np.maximum(lever, 1e-12)  # 2 p.(a x v), (v x n) x v = n vv - v vn
+    c = pp + vv - reach_m * reach_m
+    cos = np.minimum(np.maximum(c / np.maximum(np.hypot(a_cos, b_sin), 1e-12), -1.0), 1.0)
+    return np.arctan2(b_sin, a_cos) - np.arccos(cos), lever

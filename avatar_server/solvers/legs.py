@@ -32,7 +32,7 @@ import numpy as np
 from ..skeleton import Skeleton
 from ..transforms import axis_rotation, normalize, yaw_of
 from .batch import SkeletonBatch
-from .chains import aim, bone_end, hinge, hinge_angle_for_reach
+from .chains import aim, bone_end, hinge, hinge_angle_for_reach, smoothstep
 from .pose import Posture
 
 CONTACT_TOLERANCE_M = 0.005
@@ -328,8 +328,7 @@ def _sit_back(ahead: np.ndarray, height: np.ndarray, radius: np.ndarray) -> np.n
     where it opens (no infinite speed as the hips first sink below an upright thigh)."""
     e = SIT_BACK_SOFT_M
     half = np.sqrt(np.maximum(radius * radius - height * height, 0.0) + e * e) - e
-    w = np.clip(ahead / np.maximum(half, 1e-12), 0.0, 1.0)
-    w = w * w * (3.0 - 2.0 * w)  # 0 at the knee or behind it, 1 from the circle's front on
+    w = smoothstep(ahead / np.maximum(half, 1e-12), 0.0, 1.0)  # 0 at the knee or behind, 1 from the circle's front
     return np.where(ahead <= 0.0, np.minimum(ahead, -half), np.where(ahead >= half, ahead, w * ahead - (1 - w) * half))
 
 
@@ -437,14 +436,14 @@ class PaperLegs:
         if np.isfinite(p.follow_m) and np.any(st.posture != Posture.STANDING):
             shift = _follow_shift(sol.root_pos - root_pos, p.follow_m)
             shift[st.posture == Posture.STANDING] = 0.0
-            self._slide(slice(None), shift)
+            self._slide(shift)
             _shift(sol, shift)
         return sol
 
-    def _slide(self, rows, shift: np.ndarray) -> None:
+    def _slide(self, shift: np.ndarray) -> None:
         """Move the pinned feet and knees by (B, 3) ``shift``: the avatar follows the user."""
-        self.state.ball_pin[rows] += shift[:, None]
-        self.state.knee_fixed[rows] += shift[:, None]
+        self.state.ball_pin += shift[:, None]
+        self.state.knee_fixed += shift[:, None]
 
     def solve_sequence(self, root_rot: np.ndarray, root_pos: np.ndarray,
                        floor_y: float) -> tuple[LegSolution, np.ndarray]:

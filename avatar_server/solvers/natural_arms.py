@@ -80,6 +80,7 @@ import numpy as np
 
 from ..transforms import EPS, cross, normalize
 from .arms import ArmGeometry
+from .chains import reach_turn, smoothstep
 
 MIRROR = np.array([-1.0, 1.0, 1.0])
 AVOID_GAIN = 2.0  # elbow-direction push per unit of penetration (one step)
@@ -118,11 +119,6 @@ class NaturalArmParams:
     torso_forward: float = 0.25
     torso_margin_m: float = 0.03
     avoid_steps: int = 4
-
-
-def smoothstep(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    t = _clip((np.asarray(x) - lo) / (hi - lo), 0.0, 1.0)
-    return t * t * (3.0 - 2.0 * t)
 
 
 def _mirror(geom: ArmGeometry) -> np.ndarray:
@@ -358,11 +354,7 @@ def _reach_with_clavicle(clav: np.ndarray, sc: np.ndarray, sh: np.ndarray, wrist
     d = _sum3(np.stack((v, v, p, p, p), -2) * np.stack((v, n, v, n, p), -2))
     vv, vn, pv, pn, pp = d[..., 0], d[..., 1], d[..., 2], d[..., 3], d[..., 4]
     length = np.sqrt(vv)
-    lever = np.sqrt(np.maximum(vv - vn * vn, 0.0))  # |v x n| = |v| sin(angle to n)
-    a_cos = 2.0 * pv  # the shoulder at angle t: |p - v cos t - (a x v) sin t|^2 = reach^2
-    b_sin = 2.0 * (vv * pn - vn * pv) / np.maximum(lever, 1e-12)  # 2 p.(a x v), (v x n) x v = n vv - v vn
-    c = pp + vv - reach_m * reach_m
-    need = np.arctan2(b_sin, a_cos) - np.arccos(_clip(c / np.maximum(np.hypot(a_cos, b_sin), 1e-12), -1.0, 1.0))
+    need, lever = reach_turn(vv, vn, pv, pn, pp, reach_m)
     soft = REACH_SOFT_M / np.maximum(length, 1e-3)  # the soft corner, as an angle
     turn = max_rad - _soft_max0(max_rad - _soft_max0(need, soft), soft)
     turn = turn * smoothstep(lever / np.maximum(length, 1e-12), 0.05, 0.2)

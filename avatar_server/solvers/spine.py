@@ -26,7 +26,7 @@ import numpy as np
 
 from ..skeleton import Skeleton
 from ..transforms import cross, matrix_from_rotvec, norm, normalize, swing_twist
-from .chains import smooth_ramp
+from .chains import smooth_ramp, smoothstep
 
 LUMBAR_THORACIC = ("vl5", "vl4", "vl3", "vl2", "vl1") + tuple(f"vt{i}" for i in range(12, 0, -1))
 CERVICAL = ("vc7", "vc6", "vc5", "vc4", "vc3", "vc2", "vc1")
@@ -285,9 +285,7 @@ def _reach_further(geom: SpineGeometry, rv: np.ndarray, target: np.ndarray,
     probe = np.repeat(np.array([0.0, 0.5, 1.0 - REACH_DS]), b)
     c0, ch, c_ds = norm(chord(geom, np.tile(twist, (3, 1)) + probe[:, None] * np.tile(bend, (3, 1)))).reshape(3, b)
     gain = (c_ds - have) / REACH_DS  # length bought per unit of s given up
-    lo_m, hi_m = REACH_SLOPE_M
-    w = np.clip((gain - lo_m) / (hi_m - lo_m), 0.0, 1.0)
-    w = w * w * (3.0 - 2.0 * w)
+    w = smoothstep(gain, *REACH_SLOPE_M)
     curve = 2.0 * (c0 + have - 2.0 * ch)  # c ~ c0 + slope s + curve s^2
     slope = have - c0 - curve
     concave = curve < 0.0  # the parabola's highest point on [0, 1], continuous in the three lengths
