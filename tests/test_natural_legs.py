@@ -106,6 +106,24 @@ def test_walking_forward_alternates_steps_planted_feet_fixed_and_keep_up(geom):
     assert hip_ankle.max() < 0.8
 
 
+def test_walking_feet_leave_and_meet_the_floor_without_a_jolt(geom):
+    """The swing's arc has no slope at lift-off and landing: a frame into or before the end
+    of a 0.45 s swing the ball is a few % of the arc's height up (sin(pi s) had it at 12 %)."""
+    _, sol, _, _, _, _ = _run(geom, _walk(geom, 480))
+    y = sol.ball[..., 1] - FLOOR
+    moved = np.r_[np.zeros((1, 2), bool), ~_planted(sol)]  # moved[i]: the ball moved into frame i
+    swings = 0
+    for k in range(2):
+        for s in np.flatnonzero(~moved[:-1, k] & moved[1:, k]) + 1:
+            still = np.flatnonzero(~moved[s:, k])
+            if not len(still):
+                continue  # cut off by the end of the walk
+            arc = y[s - 1:s + still[0], k]  # planted before, then each frame of the swing to the landing
+            assert arc[1] < 0.05 * arc.max() and arc[-2] < 0.05 * arc.max(), (k, s, arc[1], arc[-2], arc.max())
+            swings += 1
+    assert swings >= 10
+
+
 def _landings(geom, pos, after_s, **params):
     """Solve the pelvis path pos (60 Hz, facing +Z) with the given parameters: (solution,
     times, the (frame, foot) of each landing after ``after_s``)."""

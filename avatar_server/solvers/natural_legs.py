@@ -12,7 +12,7 @@ The rules (parameters: :class:`NaturalLegParams`; what each bought: docs/solvers
   ``knee_bend_min_deg`` (0: thigh and shank in line, straighter than the rest skeleton,
   whose knees are bent by about 18 degrees) when the pelvis is still, rising linearly with
   the pelvis speed to ``gait_knee_bend_deg`` at ``gait_speed_m_s`` (people walk and run on
-  bent knees), plus ``swing_knee_bend_deg`` x sin(pi x swing progress) times that ramp on
+  bent knees), plus ``swing_knee_bend_deg`` x :func:`swing_arc` (swing progress) times that ramp on
   a swinging leg. A planted foot the leg cannot reach flat lifts its heel about the ball
   (toe-off) rather than the knee bending more: standing tall the legs are straight.
 - **Planted feet**: each foot has a planted ball-of-foot position on the floor and a
@@ -30,7 +30,7 @@ The rules (parameters: :class:`NaturalLegParams`; what each bought: docs/solvers
   place (taken without look-ahead), or its heading is more than ``step_turn_deg`` off.
   One foot at a time: the one furthest off. The swing lasts
   ``swing_s`` minus ``swing_s_per_m_s`` per m/s of pelvis speed (at least
-  ``swing_min_s``), follows a smooth arc ``lift_m`` + ``lift_per_m_s`` x speed high, and
+  ``swing_min_s``), follows a smooth arc (:func:`swing_arc`) ``lift_m`` + ``lift_per_m_s`` x speed high, and
   lands on the neutral place predicted for the landing time (re-predicted every tick),
   predicted with the smoothed velocity less ``1 - land_sway_weight`` of the sideways sway
   (the sway reverses every step: extrapolated whole it throws the landing outwards).
@@ -220,6 +220,15 @@ def _smooth(s: float) -> float:
     return s * s * (3.0 - 2.0 * s)
 
 
+def swing_arc(s: float) -> float:
+    """The swing's lift and extra knee bend over its progress s (0 at lift-off, 1 at
+    landing): sin^2(pi s), 1 at mid-swing. Its slope is 0 at both ends, so a foot leaves
+    and meets the floor without a jolt (sin(pi s) rose at pi per swing: knees and ankles
+    jerked 4 % more over the dev clips)."""
+    a = math.sin(math.pi * min(max(s, 0.0), 1.0))
+    return a * a
+
+
 class _Rules:
     """The per-avatar state machine of one skeleton: pure Python scalars, one tick at a time."""
 
@@ -323,7 +332,7 @@ class _Rules:
         if s >= 1.0:
             return tx, tz, tyaw, 0.0, s
         e = _smooth(s)
-        lift = f.slift * (1.0 - e) + f.height * math.sin(math.pi * max(s, 0.0))
+        lift = f.slift * (1.0 - e) + f.height * swing_arc(s)
         return f.sx + (tx - f.sx) * e, f.sz + (tz - f.sz) * e, f.syaw + _wrap(tyaw - f.syaw) * e, lift, s
 
     def _gait_swing(self, k: int, f: _Foot, st: _Avatar, t: float, hips, yaw: float, speed: float,
@@ -467,7 +476,7 @@ class _Rules:
                     f.x, f.z, f.yaw, f.swing, f.fixed = bx, bz, fy, False, None
                     b = bend
                 else:
-                    b = bend + self.bend_swing * ramp * math.sin(math.pi * min(max(s, 0.0), 1.0))
+                    b = bend + self.bend_swing * ramp * swing_arc(s)
             else:
                 bx, bz, fy, lift = f.x, f.z, f.yaw, 0.0
                 b = bend

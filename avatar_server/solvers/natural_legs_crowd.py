@@ -361,12 +361,13 @@ class CrowdLegs:
         land = s >= 1.0
         e = _smooth(s)
         sin_s = _m(math.sin, math.pi * np.where(0.0 > s, 0.0, s))  # s < 1: also sin(pi min(max(s, 0), 1))
+        arc = sin_s * sin_s  # swing_arc(s)
         sx, sz, syaw = fs(SSX)[f], fs(SSZ)[f], fs(SYAW)[f]
         out[0, f] = np.where(land, tx, sx + (tx - sx) * e)
         out[1, f] = np.where(land, tz, sz + (tz - sz) * e)
-        out[2, f] = np.where(land, 0.0, fs(SLIFT)[f] * (1.0 - e) + fs(HEIGHT)[f] * sin_s)
+        out[2, f] = np.where(land, 0.0, fs(SLIFT)[f] * (1.0 - e) + fs(HEIGHT)[f] * arc)
         out[3, f] = np.where(land, tyaw, syaw + _wrap(tyaw - syaw) * e)
-        out[6, f] = np.where(land, bend[i], bend[i] + self.r0.bend_swing * ramp[i] * sin_s)
+        out[6, f] = np.where(land, bend[i], bend[i] + self.r0.bend_swing * ramp[i] * arc)
         fl = f[land]
         if fl.size:
             ty = tyaw[land]
