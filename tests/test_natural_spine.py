@@ -16,14 +16,14 @@ def model():
     return SpineModel(build_skeleton(BodyDimensions(height=1.7)))
 
 
-def _solve(model, head_rot, head_pos, root_rot=None):
+def _solve(model, head_rot, head_pos, root_rot=None, hands_pos=None):
     skel = model.skeleton
     b = len(head_pos)
     root_rot = np.broadcast_to(np.eye(3), (b, 3, 3)).copy() if root_rot is None else root_rot
     root_pos = np.tile(skel.offsets_m[0], (b, 1))
     local = np.broadcast_to(np.eye(3), (b, skel.n_joints, 3, 3)).copy()
     local[:, 0] = root_rot
-    vt1_rot, vt1_pos = solve_spine_natural(model, root_rot, root_pos, head_rot, head_pos, local)
+    vt1_rot, vt1_pos = solve_spine_natural(model, root_rot, root_pos, head_rot, head_pos, local, hands_pos)
     world_rot, world_pos = forward_kinematics(skel, local, root_pos)
     return local, world_rot, world_pos, vt1_rot, vt1_pos
 
@@ -94,6 +94,37 @@ def test_twist_goes_more_to_the_thoracic_spine_than_the_lumbar(model):
     yaw = rotvec_from_matrix(local[0, skel.indices(*LUMBAR_THORACIC)])[:, 1]
     assert np.all(yaw > 0)
     assert yaw[N_LUMBAR:].sum() > 2 * yaw[:N_LUMBAR].sum()
+
+
+def test_the_shoulders_turn_towards_the_hand_that_is_ahead(model):
+    """Head straight ahead, hands at the hips' height: level hands leave the thorax square
+    (as with no hands given); the left hand 40 cm ahead of the right turns the thoracic
+    spine by hand_twist_rad_per_m x 0.4 m, the left shoulder forward, with the same turn
+    whichever way the pelvis faces; the head keeps the sensor's orientation."""
+    skel = model.skeleton
+    rest = skel.rest_positions_m[skel.index("skullbase")]
+    gain = model.params.hand_twist_rad_per_m
+    assert gain > 0
+    for yaw in (0.0, 2.0):
+        root = axis_rotation("y", np.array([yaw] * 3))
+        origin = skel.offsets_m[0]
+        head = root @ np.eye(3)
+        target = origin + root[0] @ (rest - origin)
+        hands = np.array([[[0.2, 0.0, 0.0], [-0.2, 0.0, 0.0]],  # level
+                          [[0.2, 0.0, 0.2], [-0.2, 0.0, -0.2]],  # the left 0.4 m ahead
+                          [[0.2, 0.0, -0.2], [-0.2, 0.0, 0.2]]])  # the right ahead
+        hands = origin + np.einsum("ij,hkj->hki", root[0], hands)
+        local, world_rot, _, vt1_rot, _ = _solve(model, head, np.tile(target, (3, 1)), root, hands)
+        alone, *_ = _solve(model, head[:1], target[None], root[:1])
+        np.testing.assert_allclose(local[0], alone[0], atol=1e-12)
+        turn = rotvec_from_matrix(root.transpose(0, 2, 1) @ vt1_rot)[:, 1]  # vt1 against the pelvis, about +Y
+        assert abs(turn[0]) < 1e-9
+        np.testing.assert_allclose(turn[1:], [-0.4 * gain, 0.4 * gain], rtol=0.02)
+        left, right = skel.index("l_shoulder"), skel.index("r_shoulder")
+        _, world = forward_kinematics(skel, local, np.tile(origin, (3, 1)))
+        ahead = np.einsum("hi,i->h", world[:, left] - world[:, right], root[0][:, 2])
+        assert ahead[1] > 0.03 and ahead[2] < -0.03
+        assert np.abs(world_rot[:, skel.index("skullbase")] - head).max() < 1e-9
 
 
 def test_a_smooth_head_path_gives_a_smooth_spine(model):

@@ -106,9 +106,9 @@ class NaturalSolver:
         pose.kneel_style[:] = style
         root_rot = seg_rot[:, Role.PELVIS]
         pose.local_rot[:, 0] = root_rot
-        vt1_rot, vt1_pos = solve_spine_natural(self.spine, root_rot, pose.root_pos_m, seg_rot[:, Role.HEAD],
-                                               seg_pos[:, Role.HEAD], pose.local_rot)
         hands = [Role.LEFT_HAND, Role.RIGHT_HAND]
+        vt1_rot, vt1_pos = solve_spine_natural(self.spine, root_rot, pose.root_pos_m, seg_rot[:, Role.HEAD],
+                                               seg_pos[:, Role.HEAD], pose.local_rot, seg_pos[:, hands])
         pose.reached[:] = solve_arms_natural(self.arm_rows(len(frames)), vt1_rot, vt1_pos, seg_pos[:, hands],
                                              seg_rot[:, hands], pose.local_rot, self.arm_params)
         solve_both_hands(self.hands, frames.grip, pose.local_rot)

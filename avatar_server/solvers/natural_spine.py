@@ -7,7 +7,12 @@ so the skull base lands where the head sensor puts it.
   as much as a lumbar one (the lumbar spine does most of the flexion).
 - Twist: ``trunk_twist_share`` of the head's twist relative to the pelvis goes to
   the trunk, most of it to the thoracic segments (``lumbar_twist_share`` to the
-  lumbar ones); the neck takes the rest.
+  lumbar ones); the neck takes the rest. The thoracic segments also turn by
+  ``hand_twist_rad_per_m`` per metre that the left hand is ahead of the right along
+  the pelvis's forward axis, the left shoulder forward: the shoulders swing with the
+  arms in a gait and follow a one-handed reach (on the dev clips the shoulder line's
+  turn against the pelvis correlates with that distance at -0.94 to -0.98 in the walks
+  and runs).
 - Neck: the head's orientation relative to vt1 is spread over the seven cervical
   joints (``neck_share`` of it) and the skull base takes the remainder, so the
   head has exactly the sensor's orientation.
@@ -62,6 +67,7 @@ class NaturalSpineParams:
     prior_weight_m: float = 0.05  # how strongly (m of skull-base error per rad) the bend prior holds
     damping: float = 1e-5  # Levenberg-Marquardt damping (m^2 per rad^2)
     iterations: int = 5
+    hand_twist_rad_per_m: float = 0.3  # thoracic twist per m the left hand is ahead of the right (rad per m)
 
 
 @dataclass(frozen=True)
@@ -487,9 +493,11 @@ def solve_spine_natural(
     head_rot: np.ndarray,
     skullbase_target: np.ndarray,
     local_rot: np.ndarray,
+    hands_pos: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Fill ``local_rot`` (B, J, 3, 3) for the spine, neck and skull base; returns vt1's
-    world rotation (B, 3, 3) and position (B, 3).
+    world rotation (B, 3, 3) and position (B, 3). ``hands_pos`` (B, 2, 3): the left and
+    right hands' positions (world, m) for the hands' share of the twist; None: none.
 
     Stateless on purpose: every tick starts from the same even bend, so the live path
     gives exactly the offline result (a warm start from the previous tick saved time
@@ -505,6 +513,12 @@ def solve_spine_natural(
     trunk_twist = np.zeros((b, 6))
     trunk_twist[:, 1] = twist * (p.trunk_twist_share * p.lumbar_twist_share / N_LUMBAR)
     trunk_twist[:, 4] = twist * (p.trunk_twist_share * (1 - p.lumbar_twist_share) / N_THORACIC)
+    if hands_pos is not None and p.hand_twist_rad_per_m:
+        # the shoulders turn with the arms, the left one forward when the left hand is ahead of
+        # the right (the arms' swing in a gait, a one-handed reach); a turn about +Y takes the
+        # left (+X) shoulder back, hence the minus
+        ahead = np.einsum("bj,bj->b", root_rot[:, :, 2], hands_pos[:, 0] - hands_pos[:, 1])
+        trunk_twist[:, 4] -= ahead * (p.hand_twist_rad_per_m / N_THORACIC)
 
     def rotvecs(x: np.ndarray) -> np.ndarray:
         """Per-segment lumbar and thoracic rotation vectors (..., B, 2, 3) for unknowns x (..., B, 4)."""
