@@ -343,7 +343,7 @@ def test_the_clavicle_brings_a_hand_just_out_of_reach_into_reach_smoothly(side):
     # the extra clavicle turn stays within its bound
     local_off, _, _, _ = solve(side, targets, params=off)
     extra = rotation_steps_deg(np.stack([local_off[:, sc], local[:, sc]], axis=0))[0]
-    assert extra.max() <= 20.0 + 1e-6 and extra[short].mean() > 1.0
+    assert extra.max() <= NaturalArmParams().reach_clavicle_deg + 1e-6 and extra[short].mean() > 1.0
     # continuous through the edge of reach: a target drawn slowly out past full reach and back.
     # A straightening elbow turns as the square root of the distance to full reach (so does
     # the plain two-bone IK's): 4x finer steps, the largest step about halves (a jump would

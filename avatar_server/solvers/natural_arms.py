@@ -112,7 +112,7 @@ class NaturalArmParams:
     roll_weight: float = 0.6
     hand_axis_weight: float = 0.4
     hand_axis_fade: float = 0.3  # forearm lengths
-    reach_clavicle_deg: float = 20.0
+    reach_clavicle_deg: float = 30.0
     # torso
     torso_half_width: float = 0.75
     torso_half_depth: float = 0.5
