@@ -12,7 +12,7 @@ so the skull base lands where the head sensor puts it.
   the pelvis's forward axis, the left shoulder forward: the shoulders swing with the
   arms in a gait and follow a one-handed reach (on the dev clips the shoulder line's
   turn against the pelvis correlates with that distance at -0.94 to -0.98 in the walks
-  and runs).
+  and runs: benchmarks/thorax_study.py).
 - Neck: the head's orientation relative to vt1 is spread over the seven cervical
   joints (``neck_share`` of it) and the skull base takes the remainder, so the
   head has exactly the sensor's orientation.
