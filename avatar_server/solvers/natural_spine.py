@@ -60,7 +60,7 @@ N_THORACIC = 12
 
 @dataclass(frozen=True)
 class NaturalSpineParams:
-    trunk_twist_share: float = 0.4
+    trunk_twist_share: float = 0.2
     lumbar_twist_share: float = 0.25
     thoracic_bend_ratio: float = 0.5
     neck_share: float = 0.65
