@@ -687,20 +687,23 @@ def _solve_rows(rows: ArmRows, vt1_rot: np.ndarray, vt1_pos: np.ndarray, wrist_t
     cos, sin = np.cos(ang), np.sin(ang)
     clav = _clavicle_from_trig(cos, sin, clav_sign)
     bones = rows.bones
-    # the shoulder after the clavicle (the acromioclavicular joint stays at rest)
     acro_sh = bones[..., 1, :] + bones[..., 2, :]
-    sh = (bones[..., 0, :] + (clav @ acro_sh[..., None])[..., 0]) * m
-    w = wr - sh
-    dist = np.sqrt(_sum3(w * w))
-    n = np.where(dist[..., None] > 1e-9, w / np.maximum(dist, 1e-12)[..., None], np.array([0.0, -1.0, 0.0]))
-    uu, ll, exfx, r, phi0 = rows.hinge
-    if p.reach_clavicle_deg:
-        clav = _reach_with_clavicle(clav, bones[..., 0, :] * m, sh, wr, n, np.sqrt(uu + ll + 2.0 * (exfx + r)), m,
-                                    np.radians(p.reach_clavicle_deg))
+
+    def shoulder_and_axis(clav: np.ndarray):
+        """The shoulder after the clavicle (the acromioclavicular joint stays at rest), its
+        distance to the wrist target and the unit shoulder-to-target axis."""
         sh = (bones[..., 0, :] + (clav @ acro_sh[..., None])[..., 0]) * m
         w = wr - sh
         dist = np.sqrt(_sum3(w * w))
         n = np.where(dist[..., None] > 1e-9, w / np.maximum(dist, 1e-12)[..., None], np.array([0.0, -1.0, 0.0]))
+        return sh, dist, n
+
+    sh, dist, n = shoulder_and_axis(clav)
+    uu, ll, exfx, r, phi0 = rows.hinge
+    if p.reach_clavicle_deg:
+        clav = _reach_with_clavicle(clav, bones[..., 0, :] * m, sh, wr, n, np.sqrt(uu + ll + 2.0 * (exfx + r)), m,
+                                    np.radians(p.reach_clavicle_deg))
+        sh, dist, n = shoulder_and_axis(clav)
     # elbow flexion: chains.hinge_angle_for_reach with the rows' constants
     c = (0.5 * (dist**2 - uu - ll) - exfx) / r
     reached = np.abs(c) <= 1.0
