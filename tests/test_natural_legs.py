@@ -9,7 +9,7 @@ import pytest
 
 from avatar_server.skeleton import BodyDimensions, build_skeleton
 from avatar_server.solvers.legs import LegGeometry
-from avatar_server.solvers.natural_legs import NaturalLegParams, NaturalLegs
+from avatar_server.solvers.natural_legs import NaturalLegParams, NaturalLegs, _Avatar, _Rules
 from avatar_server.solvers.pose import KneelStyle, Posture
 from avatar_server.transforms import axis_rotation
 from tests.solver_helpers import rotation_steps_deg
@@ -122,6 +122,34 @@ def test_walking_feet_leave_and_meet_the_floor_without_a_jolt(geom):
             assert arc[1] < 0.05 * arc.max() and arc[-2] < 0.05 * arc.max(), (k, s, arc[1], arc[-2], arc.max())
             swings += 1
     assert swings >= 10
+
+
+def test_a_swing_re_timed_mid_air_goes_on_from_where_the_foot_was(geom):
+    """A gait beat that re-times a swing in flight starts the new swing from the foot's place,
+    lift and knee bend, with ``retime_velocity_keep`` of its velocity: the knee's extra bend
+    used to restart from zero (a snap of up to 30 degrees mid-air) and the foot to stop dead."""
+    p = NaturalLegParams()
+    rules = _Rules(geom, p)
+    st = _Avatar(started=True, vz=1.2)  # walking along +Z
+    hips = [(0.09, 0.9, 0.0), (-0.09, 0.9, 0.0)]
+    f = st.feet[0]
+    f.x, f.z, f.yaw = 0.1, -0.3, 0.0
+    rules._start_swing(f, 0.0, 1.2)
+    t = 0.45 * f.dur
+    x0, z0, _, lift0, s0 = rules._swing_pose(0, f, st, t, hips, 0.0)
+    bend0 = rules._swing_bend(f, s0)
+    vx0, vz0 = rules._swing_velocity(0, f, st, t, hips, 0.0)
+    assert bend0 > 0.9 and lift0 > 0.03 and vz0 > 1.0
+    rules._gait_swing(0, f, st, t, hips, 0.0, 1.2, t + 0.25)
+    x1, z1, _, lift1, s1 = rules._swing_pose(0, f, st, t, hips, 0.0)
+    assert s1 == 0.0
+    assert (x1, z1, lift1) == pytest.approx((x0, z0, lift0), abs=1e-12)
+    assert rules._swing_bend(f, s1) == pytest.approx(bend0, abs=1e-12)
+    vx1, vz1 = rules._swing_velocity(0, f, st, t + 1e-9, hips, 0.0)
+    assert (vx1, vz1) == pytest.approx((p.retime_velocity_keep * vx0, p.retime_velocity_keep * vz0), rel=1e-3, abs=1e-6)
+    # and it still lands where the new swing aims, on time
+    tx, tz, _ = rules._swing_target(0, f, st, t + 0.25, hips, 0.0)
+    assert rules._swing_pose(0, f, st, t + 0.25, hips, 0.0)[:2] == pytest.approx((tx, tz), abs=1e-12)
 
 
 def _landings(geom, pos, after_s, **params):

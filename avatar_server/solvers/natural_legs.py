@@ -47,7 +47,9 @@ The rules (parameters: :class:`NaturalLegParams`; what each bought: docs/solvers
   before the minimum after next, the other lands that long before the next one, both
   ``run_land_frac`` periods ahead. The steps of the next predicted minimum are taken
   ``beat_lead_s`` after it (the detection comes later; a detection that agrees changes
-  nothing, one that disagrees re-times the swings from where the feet are). In gait only
+  nothing, one that disagrees re-times the swings from where the feet are, their lift and
+  knee bend carried on from where they were and ``retime_velocity_keep`` of the foot's
+  velocity kept). In gait only
   these steps and an overstretched leg (``gait_overstretch``) step; without a minimum for
   ``gait_hold_periods`` periods the trigger rules above take over again.
 - **Crouch**: the feet stay planted and the knees bend by IK towards the feet's
@@ -140,6 +142,7 @@ class NaturalLegParams:
     walk_land_early_s: float = 0.05  # walking: the swinging foot lands this long before the next minimum (s)
     gait_hold_periods: float = 1.5  # without a bob minimum for this many periods, stepping falls back to triggers
     swing_catch_s: float = 0.08  # a gait foot still swinging when it should have landed lands within this (s)
+    retime_velocity_keep: float = 0.5  # a re-timed swing starts with this fraction of the foot's velocity
     beat_lead_s: float = 0.0  # the steps of a predicted minimum are taken this long after it (s)
     gait_overstretch: float = 1.05  # while in gait, only a leg overstretched beyond this fraction steps off-beat
     # crouch
@@ -176,6 +179,9 @@ class _Foot:
     fixed: tuple[float, float, float] | None = None  # fixed swing target (x, z, yaw), else neutral
     ahead: float = 0.0  # landing look-ahead (s of velocity) beyond the landing time
     slift: float = 0.0  # lift at the swing's start (a re-timed swing)
+    sbend: float = 0.0  # extra knee-bend factor (0..1, of swing_knee_bend_deg) at the swing's start (re-timed)
+    vx0: float = 0.0  # horizontal velocity kept at the swing's start (a re-timed swing; m/s)
+    vz0: float = 0.0
     down: bool = False  # knee-down state
     w: float = 0.0  # kneel weight (linear ramp; smoothstep applied on output)
 
@@ -320,37 +326,70 @@ class _Rules:
         f.swing = False
         f.fixed = None
 
+    def _swing_target(self, k: int, f: _Foot, st: _Avatar, t: float, hips, yaw: float):
+        """Where a swinging foot lands, as predicted at time t: (bx, bz, yaw)."""
+        if f.fixed is not None:
+            return f.fixed
+        w = self.sway_off * self._sway(st, yaw)  # the sway reverses before the landing: not extrapolated
+        return self._neutral(k, hips[k], yaw, st.vx - w * math.cos(yaw), st.vz + w * math.sin(yaw),
+                             max(f.dur - (t - f.t0), 0.0) + f.ahead)
+
     def _swing_pose(self, k: int, f: _Foot, st: _Avatar, t: float, hips, yaw: float):
         """Where a swinging foot is at time t: (bx, bz, yaw, lift, progress)."""
         s = (t - f.t0) / f.dur
-        if f.fixed is not None:
-            tx, tz, tyaw = f.fixed
-        else:
-            w = self.sway_off * self._sway(st, yaw)  # the sway reverses before the landing: not extrapolated
-            tx, tz, tyaw = self._neutral(k, hips[k], yaw, st.vx - w * math.cos(yaw), st.vz + w * math.sin(yaw),
-                                         max(f.dur - (t - f.t0), 0.0) + f.ahead)
+        tx, tz, tyaw = self._swing_target(k, f, st, t, hips, yaw)
         if s >= 1.0:
             return tx, tz, tyaw, 0.0, s
         e = _smooth(s)
         lift = f.slift * (1.0 - e) + f.height * swing_arc(s)
-        return f.sx + (tx - f.sx) * e, f.sz + (tz - f.sz) * e, f.syaw + _wrap(tyaw - f.syaw) * e, lift, s
+        x, z = f.sx + (tx - f.sx) * e, f.sz + (tz - f.sz) * e
+        if f.vx0 or f.vz0:  # the kept velocity: the cubic Hermite basis s (1 - s)^2, slope 1 at 0, gone at 1
+            h = f.dur * s * (1.0 - s) * (1.0 - s)
+            x, z = x + f.vx0 * h, z + f.vz0 * h
+        return x, z, f.syaw + _wrap(tyaw - f.syaw) * e, lift, s
+
+    @staticmethod
+    def _swing_bend(f: _Foot, s: float) -> float:
+        """The swing's extra knee-bend factor (0..1, of swing_knee_bend_deg) at progress s < 1: the
+        arc's, plus a re-timed swing's bend at its start fading as the foot goes (a swing re-timed
+        to land at once has no new arc, see _gait_swing)."""
+        arc = swing_arc(s) if f.height > 0.0 else 0.0
+        if f.sbend:
+            return min(f.sbend * (1.0 - _smooth(s)) + arc, 1.0)
+        return arc
+
+    def _swing_velocity(self, k: int, f: _Foot, st: _Avatar, t: float, hips, yaw: float) -> tuple[float, float]:
+        """A swinging foot's horizontal velocity (m/s) along its path at time t (progress in (0, 1)),
+        with its landing place as predicted now."""
+        s = (t - f.t0) / f.dur
+        tx, tz, _ = self._swing_target(k, f, st, t, hips, yaw)
+        de = 6.0 * s * (1.0 - s) / f.dur  # d smoothstep / dt
+        dh = (1.0 - s) * (1.0 - 3.0 * s)  # d (dur s (1 - s)^2) / dt
+        return (tx - f.sx) * de + f.vx0 * dh, (tz - f.sz) * de + f.vz0 * dh
 
     def _gait_swing(self, k: int, f: _Foot, st: _Avatar, t: float, hips, yaw: float, speed: float,
                     land: float) -> None:
         """Swing (or re-time a swinging) foot to land at time ``land`` on the gait's landing place."""
         p = self.p
+        slift = sbend = vx = vz = 0.0
         if f.swing:
+            # re-timed: from where the foot is, its lift and knee bend carried on (the new swing's
+            # start fades them out; restarted from zero the knee snapped straight mid-air) and
+            # part of its velocity kept (the old velocity aims at the old landing place)
             bx, bz, fy, lift, s = self._swing_pose(k, f, st, t, hips, yaw)
             if s >= 1.0:
                 return
+            if s > 0.0:
+                sbend = self._swing_bend(f, s)
+                vx, vz = self._swing_velocity(k, f, st, t, hips, yaw)
             f.x, f.z, f.yaw = bx, bz, fy
             slift = lift
-        else:
-            slift = 0.0
         frac = p.run_land_frac if speed > p.run_speed_m_s else p.gait_land_frac
         self._start_swing(f, t, speed, dur=max(land - t, p.swing_catch_s),
                           ahead=max(frac * st.period - (t - st.last_min_t), 0.0) if land <= t else frac * st.period)
         f.slift = slift
+        f.sbend = sbend
+        f.vx0, f.vz0 = vx * p.retime_velocity_keep, vz * p.retime_velocity_keep
         if slift > 0.0:
             f.height = 0.0 if land - t < 0.5 * p.swing_min_s else f.height
 
@@ -361,7 +400,7 @@ class _Rules:
         f.t0 = t
         f.dur = max(p.swing_min_s, p.swing_s - p.swing_s_per_m_s * speed) if dur is None else dur
         f.ahead = p.land_lookahead_s if ahead is None else ahead
-        f.slift = 0.0
+        f.slift = f.sbend = f.vx0 = f.vz0 = 0.0
         f.sx, f.sz, f.syaw = f.x, f.z, f.yaw
         f.height = p.lift_m + p.lift_per_m_s * speed
         f.fixed = fixed
@@ -476,7 +515,7 @@ class _Rules:
                     f.x, f.z, f.yaw, f.swing, f.fixed = bx, bz, fy, False, None
                     b = bend
                 else:
-                    b = bend + self.bend_swing * ramp * swing_arc(s)
+                    b = bend + self.bend_swing * ramp * self._swing_bend(f, s)
             else:
                 bx, bz, fy, lift = f.x, f.z, f.yaw, 0.0
                 b = bend

@@ -36,12 +36,13 @@ _AVATAR_FIELDS = ("started", "t", "px", "pz", "vx", "vz", "vy", "hy", "fx", "fz"
                   "bob_desc", "bob_low", "bob_t_low", "bob_sway_low", "bob_high", "last_min_t", "period",
                   "last_stance", "beat_t", "beat_done")
 _FOOT_FIELDS = ("x", "z", "yaw", "swing", "t0", "dur", "sx", "sz", "syaw", "height", "fixed", "fix_x", "fix_z",
-                "fix_yaw", "ahead", "slift", "down", "w", "cos_yaw", "sin_yaw")  # the last two: math.cos/sin of yaw
+                "fix_yaw", "ahead", "slift", "sbend", "vx0", "vz0", "down", "w",
+                "cos_yaw", "sin_yaw")  # the last two: math.cos/sin of yaw
 (STARTED, T, PX, PZ, VX, VZ, VY, HY, FX, FZ, SX, SZ, STYLE, LOW_H, BOB_DESC, BOB_LOW, BOB_T_LOW, BOB_SWAY_LOW,
  BOB_HIGH, LAST_MIN_T, PERIOD, LAST_STANCE, BEAT_T, BEAT_DONE) = range(len(_AVATAR_FIELDS))
 _F0 = len(_AVATAR_FIELDS)
-(X, Z, YAW, SWING, T0, DUR, SSX, SSZ, SYAW, HEIGHT, FIXED, FIX_X, FIX_Z, FIX_YAW, AHEAD, SLIFT, DOWN, W, CYAW,
- SNYAW) = range(_F0, _F0 + 2 * len(_FOOT_FIELDS), 2)
+(X, Z, YAW, SWING, T0, DUR, SSX, SSZ, SYAW, HEIGHT, FIXED, FIX_X, FIX_Z, FIX_YAW, AHEAD, SLIFT, SBEND, VX0, VZ0,
+ DOWN, W, CYAW, SNYAW) = range(_F0, _F0 + 2 * len(_FOOT_FIELDS), 2)
 N_FIELDS = _F0 + 2 * len(_FOOT_FIELDS)
 _avatar_values = attrgetter(*_AVATAR_FIELDS)
 _foot_values = attrgetter(*_FOOT_FIELDS[:10])
@@ -49,8 +50,8 @@ _foot_values = attrgetter(*_FOOT_FIELDS[:10])
 
 def _foot_row(f: _Foot) -> list:
     fixed = f.fixed
-    return [*_foot_values(f), fixed is not None, *(fixed or (0.0, 0.0, 0.0)), f.ahead, f.slift, f.down, f.w,
-            math.cos(f.yaw), math.sin(f.yaw)]
+    return [*_foot_values(f), fixed is not None, *(fixed or (0.0, 0.0, 0.0)), f.ahead, f.slift, f.sbend, f.vx0,
+            f.vz0, f.down, f.w, math.cos(f.yaw), math.sin(f.yaw)]
 
 
 def _row(st: _Avatar) -> list:
@@ -62,7 +63,7 @@ def _row(st: _Avatar) -> list:
 
 def _foot(v: list[float]) -> _Foot:
     return _Foot(v[0], v[1], v[2], v[3] != 0.0, v[4], v[5], v[6], v[7], v[8], v[9],
-                 (v[11], v[12], v[13]) if v[10] != 0.0 else None, v[14], v[15], v[16] != 0.0, v[17])
+                 (v[11], v[12], v[13]) if v[10] != 0.0 else None, *v[14:19], v[19] != 0.0, v[20])
 
 
 def _avatar(r: list[float]) -> _Avatar:
@@ -332,7 +333,7 @@ class CrowdLegs:
             fs(T0)[f] = t[ii]
             fs(DUR)[f] = np.where(dur > p.swing_min_s, dur, p.swing_min_s)
             fs(AHEAD)[f] = p.land_lookahead_s
-            fs(SLIFT)[f] = 0.0
+            fs(SLIFT)[f] = fs(SBEND)[f] = fs(VX0)[f] = fs(VZ0)[f] = 0.0
             fs(SSX)[f], fs(SSZ)[f], fs(SYAW)[f] = fs(X)[f], fs(Z)[f], fs(YAW)[f]
             fs(HEIGHT)[f] = p.lift_m + p.lift_per_m_s * sp
             fs(FIXED)[f] = 0.0
@@ -363,11 +364,20 @@ class CrowdLegs:
         sin_s = _m(math.sin, math.pi * np.where(0.0 > s, 0.0, s))  # s < 1: also sin(pi min(max(s, 0), 1))
         arc = sin_s * sin_s  # swing_arc(s)
         sx, sz, syaw = fs(SSX)[f], fs(SSZ)[f], fs(SYAW)[f]
-        out[0, f] = np.where(land, tx, sx + (tx - sx) * e)
-        out[1, f] = np.where(land, tz, sz + (tz - sz) * e)
-        out[2, f] = np.where(land, 0.0, fs(SLIFT)[f] * (1.0 - e) + fs(HEIGHT)[f] * arc)
+        x, z = sx + (tx - sx) * e, sz + (tz - sz) * e
+        vx0, vz0 = fs(VX0)[f], fs(VZ0)[f]
+        kept = (vx0 != 0.0) | (vz0 != 0.0)  # a re-timed swing's kept velocity (_Rules._swing_pose)
+        if kept.any():
+            h = dur * s * (1.0 - s) * (1.0 - s)
+            x, z = np.where(kept, x + vx0 * h, x), np.where(kept, z + vz0 * h, z)
+        height, sbend = fs(HEIGHT)[f], fs(SBEND)[f]
+        knee = np.where(height > 0.0, arc, 0.0)  # _Rules._swing_bend
+        knee = np.where(sbend != 0.0, np.minimum(sbend * (1.0 - e) + knee, 1.0), knee)
+        out[0, f] = np.where(land, tx, x)
+        out[1, f] = np.where(land, tz, z)
+        out[2, f] = np.where(land, 0.0, fs(SLIFT)[f] * (1.0 - e) + height * arc)
         out[3, f] = np.where(land, tyaw, syaw + _wrap(tyaw - syaw) * e)
-        out[6, f] = np.where(land, bend[i], bend[i] + self.r0.bend_swing * ramp[i] * arc)
+        out[6, f] = np.where(land, bend[i], bend[i] + self.r0.bend_swing * ramp[i] * knee)
         fl = f[land]
         if fl.size:
             ty = tyaw[land]
