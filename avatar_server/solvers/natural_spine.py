@@ -65,7 +65,7 @@ class NaturalSpineParams:
     thoracic_bend_ratio: float = 0.5
     neck_share: float = 0.65
     prior_weight_m: float = 0.05  # how strongly (m of skull-base error per rad) the bend prior holds
-    damping: float = 1e-5  # Levenberg-Marquardt damping (m^2 per rad^2)
+    damping: float = 3e-2  # Levenberg-Marquardt damping (m^2 per rad^2)
     iterations: int = 5
     hand_twist_rad_per_m: float = 0.3  # thoracic twist per m the left hand is ahead of the right (rad per m)
 
