@@ -142,6 +142,26 @@ def test_a_smooth_head_path_gives_a_smooth_spine(model):
     assert steps[1200] < 0.6 * steps[600]  # halving the step halves the turn: no jumps
 
 
+def test_a_head_path_just_out_of_reach_gives_a_smooth_thorax(model):
+    """A skull-base target 5 % beyond the rest chord (a floor clip's head is 1.5-4 cm beyond
+    our chain's reach): the spine stretches towards it and vt1 moves continuously, halving
+    its largest step when the path's step halves. With nearly undamped steps (1e-5) vt1
+    jumped 17 mm between neighbouring targets, against a median step of 1.8 mm."""
+    skel = model.skeleton
+    vl5 = skel.rest_positions_m[skel.index("vl5")]
+    chord = skel.rest_positions_m[skel.index("skullbase")] - vl5
+    largest = {}
+    for n in (400, 800):
+        t = np.linspace(0, 1, n)
+        turn = np.stack([0.3 * np.sin(2 * np.pi * t), 0.2 * np.sin(4 * np.pi * t), 0.25 * np.sin(2 * np.pi * t + 1)], 1)
+        target = vl5 + np.einsum("nij,j->ni", matrix_from_rotvec(turn), chord) * 1.05
+        head_rot = matrix_from_rotvec(np.stack([0.2 * np.sin(2 * np.pi * t), 0.3 * np.sin(4 * np.pi * t), 0 * t], 1))
+        _, _, world, _, vt1_pos = _solve(model, head_rot, target)
+        assert np.linalg.norm(world[:, model.skullbase] - target, axis=-1).max() < 0.025  # as near as it gets
+        largest[n] = np.linalg.norm(np.diff(vt1_pos, axis=0), axis=-1).max()
+    assert largest[800] < 0.6 * largest[400], largest
+
+
 @pytest.mark.parametrize("scale", [0.0, 1e-9, 0.05, 0.4])
 def test_closed_form_chain_equals_the_matrix_chain(model, scale):
     """The solver's closed-form chain (shared-axis Rodrigues sums, quaternions) gives the
