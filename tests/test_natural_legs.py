@@ -152,6 +152,31 @@ def test_a_swing_re_timed_mid_air_goes_on_from_where_the_foot_was(geom):
     assert rules._swing_pose(0, f, st, t + 0.25, hips, 0.0)[:2] == pytest.approx((tx, tz), abs=1e-12)
 
 
+def test_the_gait_posture_follows_the_walking_speed_not_its_wobble_within_a_step(geom):
+    """The knees' heading (out when still, straight ahead at gait speed) and the least knee
+    bend follow the pelvis speed; within each step a pelvis speeds up and slows down (here
+    0.25-0.55 m/s at 2 Hz), and followed directly that wobble made the knees jerk. The speed
+    smoothed once more (``gait_ramp_tau_s`` 0.1 s) takes the wobble of the knees' heading down
+    as a first-order filter does at 2 Hz, to 1 / sqrt(1 + (2 pi 2 Hz 0.1 s)^2) = 0.62 of it,
+    around the same mean."""
+    def knee_heading(tau):
+        rules = _Rules(geom, dataclasses.replace(NaturalLegParams(), gait_ramp_tau_s=tau))
+        st = _Avatar()
+        out = []
+        z = 0.0
+        for i in range(360):  # 3 s at 120 Hz
+            t = i / 120
+            z += (0.4 + 0.15 * np.sin(2 * np.pi * 2.0 * t)) / 120
+            hips = [(0.09, 0.85, z), (-0.09, 0.85, z)]
+            targets, _, _ = rules.tick(st, t, 0.0, z, hips, 0.0, 1.0, FLOOR, -1)
+            out.append(targets[4] - targets[3])  # the left knee's heading off its foot's (rad)
+        return np.array(out[240:])  # the last second: filters settled
+    raw, smooth = knee_heading(0.0), knee_heading(NaturalLegParams().gait_ramp_tau_s)
+    assert np.ptp(raw) > np.radians(1.0)
+    assert np.ptp(smooth) < 0.7 * np.ptp(raw), (np.degrees(np.ptp(smooth)), np.degrees(np.ptp(raw)))
+    assert abs(smooth.mean() - raw.mean()) < np.radians(0.5)
+
+
 def _landings(geom, pos, after_s, **params):
     """Solve the pelvis path pos (60 Hz, facing +Z) with the given parameters: (solution,
     times, the (frame, foot) of each landing after ``after_s``)."""

@@ -142,5 +142,5 @@ def test_filter_weights_per_distinct_dt_are_the_scalar_rules(distinct):
     dt = rng.choice(rng.uniform(0.001, 0.05, distinct), 400)
     r = legs._rules
     got = legs._crowd._alphas(dt)
-    for a, tau in zip(got, (r.tau_v, r.tau_fast, r.tau_slow), strict=True):
+    for a, tau in zip(got, (r.tau_v, r.tau_fast, r.tau_slow, r.tau_ramp), strict=True):
         assert np.broadcast_to(a, (400,)).tolist() == [1.0 - math.exp(-d / tau) for d in dt.tolist()]

@@ -11,7 +11,9 @@ The rules (parameters: :class:`NaturalLegParams`; what each bought: docs/solvers
 - **Least knee bend**: a leg extends to at most the hip-ankle distance of a knee bent by
   ``knee_bend_min_deg`` (0: thigh and shank in line, straighter than the rest skeleton,
   whose knees are bent by about 18 degrees) when the pelvis is still, rising linearly with
-  the pelvis speed to ``gait_knee_bend_deg`` at ``gait_speed_m_s`` (people walk and run on
+  the pelvis speed (the smoothed velocity's speed smoothed once more, ``gait_ramp_tau_s``,
+  so the wobble within a step does not reach the knees; the knees' heading below follows
+  the same) to ``gait_knee_bend_deg`` at ``gait_speed_m_s`` (people walk and run on
   bent knees), plus ``swing_knee_bend_deg`` x :func:`swing_arc` (swing progress) times that ramp on
   a swinging leg. A planted foot the leg cannot reach flat lifts its heel about the ball
   (toe-off) rather than the knee bending more: standing tall the legs are straight.
@@ -110,6 +112,7 @@ class NaturalLegParams:
     swing_knee_bend_deg: float = 30.0  # extra least bend at mid-swing (deg, times the same speed ramp)
     # velocity prediction
     velocity_tau_s: float = 0.10  # time constant of the smoothed pelvis velocity (s)
+    gait_ramp_tau_s: float = 0.10  # ... and of its speed smoothed once more, which sets the speed-dependent posture (s)
     land_lookahead_s: float = 0.15  # a step lands where the pelvis velocity carries neutral this long ahead (s)
     land_ahead_max_m: float = 0.35  # at most this far ahead (m)
     land_sway_weight: float = 0.5  # weight of the sideways sway (fast - slow velocity) in the landing velocity
@@ -215,6 +218,7 @@ class _Avatar:
     last_stance: int = -1
     beat_t: float = 0.0  # predicted time of the next bob minimum
     beat_done: bool = True  # its steps were taken already
+    gait_v: float = 0.0  # the pelvis speed smoothed once more (gait_ramp_tau_s; m/s)
 
 
 def _wrap(a: float) -> float:
@@ -266,6 +270,7 @@ class _Rules:
         # per-tick constants, each the expression the tick used to evaluate
         self.tau_v, self.tau_fast, self.tau_slow = (max(p.velocity_tau_s, 1e-6), max(p.sway_fast_tau_s, 1e-6),
                                                     max(p.sway_slow_tau_s, 1e-6))
+        self.tau_ramp = max(p.gait_ramp_tau_s, 1e-6)
         self.blend = max(p.blend_s, 1e-6)
         self.gait_div = max(p.gait_speed_m_s, 1e-6)
         self.sway_off = 1.0 - p.land_sway_weight
@@ -275,7 +280,7 @@ class _Rules:
         self.crouch_h = p.crouch_height * self.stand_h
         self.step_h = p.step_min_height * self.stand_h
         self.turn_div = max(self.turn, 1e-6)
-        self._dt_alphas = (None, 0.0, 0.0, 0.0)  # (dt, velocity, fast, slow smoothing weights) of the last dt
+        self._dt_alphas = (None, 0.0, 0.0, 0.0, 0.0)  # (dt, velocity, fast, slow, ramp weights) of the last dt
 
     # -- geometry helpers (scalar)
     def _neutral(self, k: int, hip, yaw: float, vx: float, vz: float, ahead_s: float) -> tuple[float, float, float]:
@@ -414,7 +419,7 @@ class _Rules:
         hip_h = 0.5 * (hips[0][1] + hips[1][1]) - floor_y
         if not st.started:
             st.started = True
-            st.t, st.px, st.pz, st.vx, st.vz = t, root_x, root_z, 0.0, 0.0
+            st.t, st.px, st.pz, st.vx, st.vz, st.gait_v = t, root_x, root_z, 0.0, 0.0, 0.0
             st.low_h = st.hy = hip_h
             st.bob_low = st.bob_high = hip_h  # a minimum counts only after a descent from a maximum
             st.bob_desc = False
@@ -430,12 +435,13 @@ class _Rules:
             if not (dt > 0.0) or not math.isfinite(dt):
                 dt = 0.0
             else:
-                last, a, a_fast, a_slow = self._dt_alphas  # avatars and ticks mostly share their dt
+                last, a, a_fast, a_slow, a_ramp = self._dt_alphas  # avatars and ticks mostly share their dt
                 if dt != last:
                     a = 1.0 - math.exp(-dt / self.tau_v)
                     a_fast = 1.0 - math.exp(-dt / self.tau_fast)
                     a_slow = 1.0 - math.exp(-dt / self.tau_slow)
-                    self._dt_alphas = (dt, a, a_fast, a_slow)
+                    a_ramp = 1.0 - math.exp(-dt / self.tau_ramp)
+                    self._dt_alphas = (dt, a, a_fast, a_slow, a_ramp)
                 ux, uz = (root_x - st.px) / dt, (root_z - st.pz) / dt
                 st.vx += a * (ux - st.vx)
                 st.vz += a * (uz - st.vz)
@@ -446,6 +452,7 @@ class _Rules:
                 st.sx += a_slow * (ux - st.sx)
                 st.sz += a_slow * (uz - st.sz)
                 st.t, st.px, st.pz = t, root_x, root_z
+                st.gait_v += a_ramp * (math.hypot(st.vx, st.vz) - st.gait_v)
         speed = math.hypot(st.vx, st.vz)
         feet = st.feet
         event = None if first or dt <= 0.0 else self._bob(st, t, hip_h, yaw)
@@ -500,7 +507,9 @@ class _Rules:
 
         # --- outputs
         out: list[float] = []
-        ramp = min(speed / self.gait_div, 1.0)
+        # the posture's share of gait: the speed smoothed once more (within a step the pelvis
+        # speeds up and slows down; followed directly, the knees' bend and heading jerked)
+        ramp = min(st.gait_v / self.gait_div, 1.0)
         bend = self.bend0 + self.bend_d * ramp
         for k, f in enumerate(feet):
             target = 1.0 if f.down else 0.0

@@ -34,12 +34,12 @@ from .natural_legs import _KNEE_BENDING, _KNEE_ON_GROUND, _STANDING, _Avatar, _F
 # --- the state's rows: one per avatar field, two (left, right) per foot field
 _AVATAR_FIELDS = ("started", "t", "px", "pz", "vx", "vz", "vy", "hy", "fx", "fz", "sx", "sz", "style", "low_h",
                   "bob_desc", "bob_low", "bob_t_low", "bob_sway_low", "bob_high", "last_min_t", "period",
-                  "last_stance", "beat_t", "beat_done")
+                  "last_stance", "beat_t", "beat_done", "gait_v")
 _FOOT_FIELDS = ("x", "z", "yaw", "swing", "t0", "dur", "sx", "sz", "syaw", "height", "fixed", "fix_x", "fix_z",
                 "fix_yaw", "ahead", "slift", "sbend", "vx0", "vz0", "down", "w",
                 "cos_yaw", "sin_yaw")  # the last two: math.cos/sin of yaw
 (STARTED, T, PX, PZ, VX, VZ, VY, HY, FX, FZ, SX, SZ, STYLE, LOW_H, BOB_DESC, BOB_LOW, BOB_T_LOW, BOB_SWAY_LOW,
- BOB_HIGH, LAST_MIN_T, PERIOD, LAST_STANCE, BEAT_T, BEAT_DONE) = range(len(_AVATAR_FIELDS))
+ BOB_HIGH, LAST_MIN_T, PERIOD, LAST_STANCE, BEAT_T, BEAT_DONE, GAIT_V) = range(len(_AVATAR_FIELDS))
 _F0 = len(_AVATAR_FIELDS)
 (X, Z, YAW, SWING, T0, DUR, SSX, SSZ, SYAW, HEIGHT, FIXED, FIX_X, FIX_Z, FIX_YAW, AHEAD, SLIFT, SBEND, VX0, VZ0,
  DOWN, W, CYAW, SNYAW) = range(_F0, _F0 + 2 * len(_FOOT_FIELDS), 2)
@@ -71,7 +71,7 @@ def _avatar(r: list[float]) -> _Avatar:
     order: started, t .. sz, feet, style, low_h, lying (never set), bob_desc .. beat_done."""
     return _Avatar(r[STARTED] != 0.0, *r[T:SZ + 1], (_foot(r[_F0::2]), _foot(r[_F0 + 1::2])), int(r[STYLE]),
                    r[LOW_H], False, r[BOB_DESC] != 0.0, *r[BOB_LOW:PERIOD + 1], int(r[LAST_STANCE]), r[BEAT_T],
-                   r[BEAT_DONE] != 0.0)
+                   r[BEAT_DONE] != 0.0, r[GAIT_V])
 
 
 def _m(fn, *args: np.ndarray) -> np.ndarray:
@@ -153,7 +153,7 @@ class CrowdLegs:
         ok = (dt > 0.0) & np.isfinite(dt)
         all_ok = bool(ok.all())
         dts = dt if all_ok else np.where(ok, dt, 1.0)
-        a, a_fast, a_slow = self._alphas(dts)
+        a, a_fast, a_slow, a_ramp = self._alphas(dts)
         ux, uz = (rx - S[PX]) / dts, (rz - S[PZ]) / dts
         new = {VX: S[VX] + a * (ux - S[VX]), VZ: S[VZ] + a * (uz - S[VZ]),
                VY: S[VY] + a * ((hip_h - S[HY]) / dts - S[VY]), HY: hip_h,
@@ -162,6 +162,7 @@ class CrowdLegs:
         for j, v in new.items():
             np.copyto(S[j], v, where=True if all_ok else ok)
         speed = _m(math.hypot, S[VX], S[VZ])
+        np.copyto(S[GAIT_V], S[GAIT_V] + a_ramp * (speed - S[GAIT_V]), where=True if all_ok else ok)
         cy, sy = _m(math.cos, yaw), _m(math.sin, yaw)
         sway = (S[FX] - S[SX]) * cy - (S[FZ] - S[SZ]) * sy
 
@@ -223,7 +224,7 @@ class CrowdLegs:
             self._triggers(i, t, hip_f, yaw, cy, sy, speed, floor_y, standing, gait, in_gait, sway)
 
         # --- outputs: (7, 2, N) targets bx, bz, lift, yaw, knee yaw, kneel, bend of each foot
-        ramp = speed / r0.gait_div
+        ramp = S[GAIT_V] / r0.gait_div
         ramp = np.where(1.0 < ramp, 1.0, ramp)
         bend = r0.bend0 + r0.bend_d * ramp
         w, target = S[W:W + 2], S[DOWN:DOWN + 2]  # target 1.0 if down else 0.0
@@ -248,10 +249,10 @@ class CrowdLegs:
         return rows.reshape(n, 14), posture, style
 
     def _alphas(self, dt: np.ndarray):
-        """The smoothing weights of the velocity, fast and slow filters for each dt (N,) > 0,
+        """The smoothing weights of the velocity, fast, slow and ramp filters for each dt (N,) > 0,
         each ``1 - exp(-dt / tau)`` of the distinct dt (avatars mostly share a few)."""
         r = self.r0
-        taus = (r.tau_v, r.tau_fast, r.tau_slow)
+        taus = (r.tau_v, r.tau_fast, r.tau_slow, r.tau_ramp)
         d0 = float(dt[0])
         if bool((dt == d0).all()):
             return [1.0 - math.exp(-d0 / tau) for tau in taus]
