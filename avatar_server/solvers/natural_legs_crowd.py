@@ -68,7 +68,7 @@ def _foot(v: list[float]) -> _Foot:
 
 def _avatar(r: list[float]) -> _Avatar:
     """The objects of one avatar's column (the inverse of :func:`_row`), in _Avatar's field
-    order: started, t .. sz, feet, style, low_h, lying (never set), bob_desc .. beat_done."""
+    order: started, t .. sz, feet, style, low_h, lying (never set), bob_desc .. beat_done, gait_v."""
     return _Avatar(r[STARTED] != 0.0, *r[T:SZ + 1], (_foot(r[_F0::2]), _foot(r[_F0 + 1::2])), int(r[STYLE]),
                    r[LOW_H], False, r[BOB_DESC] != 0.0, *r[BOB_LOW:PERIOD + 1], int(r[LAST_STANCE]), r[BEAT_T],
                    r[BEAT_DONE] != 0.0, r[GAIT_V])
