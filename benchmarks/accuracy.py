@@ -80,6 +80,18 @@ def main(argv: list[str] | None = None) -> int:
 
         print(f"{solver:<{wide}} jitter {mean('jitter_solved_m_s3'):8.1f} / {mean('jitter_true_m_s3'):8.1f}"
               f"   skating {mean('foot_skating_cm_s'):6.1f}   solve {mean('solve_ms_per_frame'):.3f} ms/frame")
+    print()
+    print("jitter as a multiple of the truth's: of the means, per kind of motion, and how many clips exceed 1.5x")
+    print(f"{'solver':<{wide}}{'all':>8}" + "".join(f"{k:>14}" for k in kinds) + f"{'> 1.5x':>10}")
+    for solver in solvers:
+        rs = [r for r in reports if r.solver == solver]
+
+        def ratio(rs: list) -> float:
+            return float(np.sum([r.jitter_solved_m_s3 for r in rs]) / np.sum([r.jitter_true_m_s3 for r in rs]))
+
+        over = sum(r.jitter_solved_m_s3 > 1.5 * r.jitter_true_m_s3 for r in rs)
+        print(f"{solver:<{wide}}{ratio(rs):8.2f}" + "".join(f"{ratio([r for r in rs if r.notes == k]):14.2f}"
+                                                          for k in kinds) + f"{f'{over} / {len(rs)}':>10}")
     if args.json:
         Path(args.json).write_text(json.dumps([r.to_json_dict() for r in reports], indent=1))
     return 0
