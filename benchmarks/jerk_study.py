@@ -3,13 +3,14 @@ jitter rows of docs/solvers.md.
 
     python benchmarks/jerk_study.py [--clips DIR] [--skip CLIP ...] [--top N]
 
-Jerk is the third finite difference of a point's path over dt^3 (m/s^3), as
-``evaluation.metrics.jitter_m_s3`` takes it. Per joint group, over every clip's frames
-pooled (``--skip`` leaves clips out; by default cmu_01_01, whose noisy pelvis holds a third
-of all the truth's jerk): the mean jerk, ours and the truth's, and how much of our mean the
-frames above 1,000, 2,000, 4,000 and 8,000 m/s^3 carry, and what share of the frames they
-are (a few spikes carrying much of the mean point at discontinuities, not at noise). Then
-the ``--top`` largest spikes: clip, point, frame, ours against the truth's jerk there.
+Jerk is the third finite difference of a point's path over dt^3 (m/s^3:
+``evaluation.metrics.jerk_m_s3``, whose mean is the reported jitter). Per joint group,
+over every clip's frames pooled (``--skip`` leaves clips out; by default cmu_01_01, whose
+noisy pelvis holds a third of all the truth's jerk): the mean jerk, ours and the truth's,
+and how much of our mean the frames above 1,000, 2,000, 4,000 and 8,000 m/s^3 carry, and
+what share of the frames they are (a few spikes carrying much of the mean point at
+discontinuities, not at noise). Then the ``--top`` largest spikes: clip, point, frame,
+ours against the truth's jerk there.
 Benchmark code: it reads ground truth; the solver never does.
 """
 
@@ -25,16 +26,11 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from avatar_server.evaluate import GROUPS, solve_actor  # noqa: E402
+from avatar_server.evaluation.metrics import jerk_m_s3  # noqa: E402
 from avatar_server.mocap.actor import EVAL_POINTS, actor_from_clip  # noqa: E402
 from avatar_server.mocap.bvh import load_bvh  # noqa: E402
 
 THRESHOLDS = (1000.0, 2000.0, 4000.0, 8000.0)
-
-
-def jerk(path: np.ndarray, dt: float) -> np.ndarray:
-    """(F - 3,) m/s^3: the third difference of a point's path (F, 3) over dt^3."""
-    d3 = path[3:] - 3.0 * path[2:-1] + 3.0 * path[1:-2] - path[:-3]
-    return np.linalg.norm(d3, axis=-1) / dt**3
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -57,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         dt = actor.truth.frame_time_s
         for group, names in GROUPS.items():
             for name in names:
-                j, jt = jerk(solved[:, ix[name]], dt), jerk(actor.truth.points[:, ix[name]], dt)
+                j, jt = jerk_m_s3(solved[:, ix[name]], dt)[:, 0], jerk_m_s3(actor.truth.points[:, ix[name]], dt)[:, 0]
                 ours[group].append(j)
                 truth[group].append(jt)
                 big = np.flatnonzero(j > THRESHOLDS[-1])

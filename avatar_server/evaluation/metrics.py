@@ -101,12 +101,12 @@ def group_errors_cm(pred, true, groups: Mapping[str, Sequence[int]]) -> dict[str
     return {name: mpjpe_cm(pred, true, idx) for name, idx in groups.items()}
 
 
-def jitter_m_s3(pos, dt_s: float) -> float:
-    """Mean jerk magnitude, m/s^3: |third finite difference| / dt^3 over frames and points.
+def jerk_m_s3(pos, dt_s: float) -> np.ndarray:
+    """Jerk magnitudes (F - 3, P), m/s^3: |third finite difference| / dt^3 of frames t..t+3
+    (exact for a cubic trajectory), NaN where a window touches a missing point.
 
-    pos: (F, P, 3) or (F, 3) metres sampled every ``dt_s`` seconds. The third
-    difference of frames t..t+3 is exact for a cubic trajectory. Windows that
-    touch a missing point are excluded; NaN with fewer than 4 frames.
+    pos: (F, P, 3) or (F, 3) metres sampled every ``dt_s`` seconds; empty with fewer than
+    4 frames.
     """
     pos = np.asarray(pos, dtype=float)
     if pos.ndim == 2:
@@ -114,10 +114,20 @@ def jitter_m_s3(pos, dt_s: float) -> float:
     pos = _points(pos, "pos")
     dt_s = _positive(dt_s, "dt_s")
     if pos.shape[0] < 4:
-        return math.nan
+        return np.zeros((0, pos.shape[1]))
     d3 = pos[3:] - 3.0 * pos[2:-1] + 3.0 * pos[1:-2] - pos[:-3]
     with np.errstate(invalid="ignore"):
-        return _mean(np.linalg.norm(d3, axis=-1) / dt_s**3)
+        return np.linalg.norm(d3, axis=-1) / dt_s**3
+
+
+def jitter_m_s3(pos, dt_s: float) -> float:
+    """Mean jerk magnitude, m/s^3 (:func:`jerk_m_s3` over frames and points); windows that
+    touch a missing point are excluded; NaN with fewer than 4 frames."""
+    j = jerk_m_s3(pos, dt_s)
+    if not len(j):
+        return math.nan
+    with np.errstate(invalid="ignore"):
+        return _mean(j)
 
 
 def _positive(x: float, name: str) -> float:
