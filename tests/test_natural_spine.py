@@ -142,11 +142,13 @@ def test_a_smooth_head_path_gives_a_smooth_spine(model):
     assert steps[1200] < 0.6 * steps[600]  # halving the step halves the turn: no jumps
 
 
-def test_a_head_path_just_out_of_reach_gives_a_smooth_thorax(model):
-    """A skull-base target 5 % beyond the rest chord (a floor clip's head is 1.5-4 cm beyond
-    our chain's reach): the spine stretches towards it and vt1 moves continuously, halving
-    its largest step when the path's step halves. With nearly undamped steps (1e-5) vt1
-    jumped 17 mm between neighbouring targets, against a median step of 1.8 mm."""
+@pytest.mark.parametrize("beyond", [1.05, 1.10])
+def test_a_head_path_just_out_of_reach_gives_a_smooth_thorax(model, beyond):
+    """A skull-base target 5 or 10 % beyond the rest chord (a floor clip's head is 1.5-4 cm
+    beyond our chain's reach): the spine stretches towards it and vt1 moves continuously,
+    halving its largest step when the path's step halves. With nearly undamped steps (1e-5)
+    vt1 jumped 17 mm between neighbouring targets 5 % beyond, against a median step of
+    1.8 mm; with a constant damping and refused steps, 10 mm 10 % beyond."""
     skel = model.skeleton
     vl5 = skel.rest_positions_m[skel.index("vl5")]
     chord = skel.rest_positions_m[skel.index("skullbase")] - vl5
@@ -154,10 +156,11 @@ def test_a_head_path_just_out_of_reach_gives_a_smooth_thorax(model):
     for n in (400, 800):
         t = np.linspace(0, 1, n)
         turn = np.stack([0.3 * np.sin(2 * np.pi * t), 0.2 * np.sin(4 * np.pi * t), 0.25 * np.sin(2 * np.pi * t + 1)], 1)
-        target = vl5 + np.einsum("nij,j->ni", matrix_from_rotvec(turn), chord) * 1.05
+        target = vl5 + np.einsum("nij,j->ni", matrix_from_rotvec(turn), chord) * beyond
         head_rot = matrix_from_rotvec(np.stack([0.2 * np.sin(2 * np.pi * t), 0.3 * np.sin(4 * np.pi * t), 0 * t], 1))
         _, _, world, _, vt1_pos = _solve(model, head_rot, target)
-        assert np.linalg.norm(world[:, model.skullbase] - target, axis=-1).max() < 0.025  # as near as it gets
+        reach = np.linalg.norm(world[:, model.skullbase] - target, axis=-1).max()
+        assert reach < 0.9 * (beyond - 1) * np.linalg.norm(chord)  # nearer than the straight chain gets
         largest[n] = np.linalg.norm(np.diff(vt1_pos, axis=0), axis=-1).max()
     assert largest[800] < 0.6 * largest[400], largest
 
@@ -209,8 +212,8 @@ def test_both_rodrigues_paths_give_the_same_sums(model, scale, monkeypatch):
 def test_the_spine_solve_is_close_to_its_converged_solution_on_real_motion():
     """Too few steps leave the solve short of convergence, and by how much changes from one
     frame to the next: the thorax then jumps (1-2 cm at four steps in the dev clips, which
-    the elbows amplify). On the bundled sitting clip the default steps put vt1 within
-    3.5 mm of the converged solve in 99 % of the frames (four steps: 4.4 mm)."""
+    the elbows amplify). On the bundled sitting clip the default three steps put vt1 within
+    1.8 mm of the converged solve in 99 % of the frames (two steps: 2.8 mm, one: 18 mm)."""
     from avatar_server.offline import bundled_recordings_dir, solver_inputs
     from avatar_server.recording.format import read_recording
     from avatar_server.solvers.natural import NaturalSolver
@@ -225,4 +228,4 @@ def test_the_spine_solve_is_close_to_its_converged_solution_on_real_motion():
                              spine_params=NaturalSpineParams(iterations=it)).solve_sequence(frames)
         vt1[it] = pose.world(skel)[1][:, skel.index("vt1")]
     off = np.linalg.norm(vt1[NaturalSpineParams().iterations] - vt1[30], axis=-1)
-    assert np.percentile(off, 99) < 0.0035, np.percentile(off, 99)
+    assert np.percentile(off, 99) < 0.0025, np.percentile(off, 99)

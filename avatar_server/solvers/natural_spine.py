@@ -65,8 +65,8 @@ class NaturalSpineParams:
     thoracic_bend_ratio: float = 0.5
     neck_share: float = 0.65
     prior_weight_m: float = 0.05  # how strongly (m of skull-base error per rad) the bend prior holds
-    damping: float = 3e-2  # Levenberg-Marquardt damping (m^2 per rad^2)
-    iterations: int = 5
+    damping_per_m: float = 1.0  # Levenberg-Marquardt damping per m of residual (m per rad^2)
+    iterations: int = 3
     hand_twist_rad_per_m: float = 0.3  # thoracic twist per m the left hand is ahead of the right (rad per m)
 
 
@@ -125,8 +125,8 @@ class SpineModel(SpineJoints):
 
     @cached_property
     def damping_eye(self) -> np.ndarray:
-        """(4, 4): the Levenberg-Marquardt damping on the diagonal."""
-        return self.params.damping * np.eye(4)
+        """(4, 4): the Levenberg-Marquardt damping per metre of residual, on the diagonal."""
+        return self.params.damping_per_m * np.eye(4)
 
     @cached_property
     def cervical_cumulative(self) -> np.ndarray:
@@ -553,29 +553,19 @@ def solve_spine_natural(
         return r, np.concatenate([to_vt1[:, 0], q_vt1[:, 0], neck[:, 0]])
 
     # Each step costs one evaluation of five points: the new point and its four finite-
-    # difference probes, so an accepted step already has the next Jacobian (the last step
-    # needs none: the point alone). A step that does not lower the residual is refused and
-    # retried at a quarter of its length.
+    # difference probes, so a step already has the next Jacobian (the last step needs none:
+    # the point alone). Every step is taken: refusing the ones that do not lower the residual
+    # is a branch, and neighbouring targets on either side of it gave thorax jumps. The
+    # damping is proportional to the residual: near zero on a reachable target (fast, Gauss-
+    # Newton convergence), and it keeps the steps short where the target is out of reach.
     r, kept = residual(x + _PROBES)  # (5, B, 5)
-    r0 = r[0]
-    rr = np.add.reduce(r0**2, axis=-1)
-    scale = np.ones((b, 1))
     for i in range(p.iterations):
+        r0 = r[0]
         jac = ((r[1:] - r0) / _EPS).transpose(1, 2, 0)  # (B, 5, 4)
         jt = jac.swapaxes(1, 2)
-        step = np.linalg.solve(jt @ jac + model.damping_eye, -(jt @ r0[..., None]))[..., 0]
-        x_new = x + scale * step
-        last = i + 1 == p.iterations
-        r_new, new = residual(x_new[None] if last else x_new + _PROBES)
-        rr_new = np.add.reduce(r_new[0] ** 2, axis=-1)
-        improved = rr_new < rr
-        keep = improved[:, None]
-        np.copyto(x, x_new, where=keep)
-        np.copyto(kept, new, where=improved)
-        if not last:
-            np.copyto(r, r_new, where=keep)  # (r0 is r's view)
-            np.copyto(rr, rr_new, where=improved)
-            scale = np.where(keep, 1.0, 0.25 * scale)
+        damping = np.sqrt(np.add.reduce(r0**2, axis=-1))[:, None, None] * model.damping_eye
+        x = x + np.linalg.solve(jt @ jac + damping, -(jt @ r0[..., None]))[..., 0]
+        r, kept = residual(x[None] if i + 1 == p.iterations else x + _PROBES)
 
     trunk = rotvecs(x)
     kept = np.ascontiguousarray(kept.T)
