@@ -229,3 +229,18 @@ def test_the_spine_solve_is_close_to_its_converged_solution_on_real_motion():
         vt1[it] = pose.world(skel)[1][:, skel.index("vt1")]
     off = np.linalg.norm(vt1[NaturalSpineParams().iterations] - vt1[30], axis=-1)
     assert np.percentile(off, 99) < 0.0025, np.percentile(off, 99)
+
+
+@pytest.mark.parametrize("scale_m", [0.0, 1e-6, 0.1, 10.0, 1e6])
+def test_targets_anywhere_give_finite_rotations_and_the_sensors_head(model, scale_m):
+    """Every step of the solve is taken (none is refused), so nothing but the damping keeps
+    it in bounds: skull-base targets from on the rest chord to 1,000 km away, with any head
+    turn, give finite rotations and the head exactly the sensor's orientation."""
+    rng = np.random.default_rng(17)
+    n = 200
+    rest = model.skeleton.rest_positions_m[model.skullbase]
+    target = rest + rng.normal(size=(n, 3)) * scale_m
+    head_rot = matrix_from_rotvec(rng.normal(size=(n, 3)) * 3.0)
+    local, world_rot, world_pos, vt1_rot, vt1_pos = _solve(model, head_rot, target)
+    assert np.isfinite(local).all() and np.isfinite(world_pos).all() and np.isfinite(vt1_pos).all()
+    assert np.abs(world_rot[:, model.skullbase] - head_rot).max() < 1e-9
