@@ -339,10 +339,11 @@ class _Rules:
         return self._neutral(k, hips[k], yaw, st.vx - w * math.cos(yaw), st.vz + w * math.sin(yaw),
                              max(f.dur - (t - f.t0), 0.0) + f.ahead)
 
-    def _swing_pose(self, k: int, f: _Foot, st: _Avatar, t: float, hips, yaw: float):
-        """Where a swinging foot is at time t: (bx, bz, yaw, lift, progress)."""
+    def _swing_pose(self, k: int, f: _Foot, st: _Avatar, t: float, hips, yaw: float, target=None):
+        """Where a swinging foot is at time t: (bx, bz, yaw, lift, progress); ``target``: its
+        landing place as :meth:`_swing_target` predicts it at t, if the caller has it."""
         s = (t - f.t0) / f.dur
-        tx, tz, tyaw = self._swing_target(k, f, st, t, hips, yaw)
+        tx, tz, tyaw = self._swing_target(k, f, st, t, hips, yaw) if target is None else target
         if s >= 1.0:
             return tx, tz, tyaw, 0.0, s
         e = _smooth(s)
@@ -363,11 +364,12 @@ class _Rules:
             return min(f.sbend * (1.0 - _smooth(s)) + arc, 1.0)
         return arc
 
-    def _swing_velocity(self, k: int, f: _Foot, st: _Avatar, t: float, hips, yaw: float) -> tuple[float, float]:
+    def _swing_velocity(self, k: int, f: _Foot, st: _Avatar, t: float, hips, yaw: float,
+                        target=None) -> tuple[float, float]:
         """A swinging foot's horizontal velocity (m/s) along its path at time t (progress in (0, 1)),
-        with its landing place as predicted now."""
+        with its landing place as predicted now (``target``, if the caller has it)."""
         s = (t - f.t0) / f.dur
-        tx, tz, _ = self._swing_target(k, f, st, t, hips, yaw)
+        tx, tz, _ = self._swing_target(k, f, st, t, hips, yaw) if target is None else target
         de = 6.0 * s * (1.0 - s) / f.dur  # d smoothstep / dt
         dh = (1.0 - s) * (1.0 - 3.0 * s)  # d (dur s (1 - s)^2) / dt
         return (tx - f.sx) * de + f.vx0 * dh, (tz - f.sz) * de + f.vz0 * dh
@@ -381,12 +383,13 @@ class _Rules:
             # re-timed: from where the foot is, its lift and knee bend carried on (the new swing's
             # start fades them out; restarted from zero the knee snapped straight mid-air) and
             # part of its velocity kept (the old velocity aims at the old landing place)
-            bx, bz, fy, lift, s = self._swing_pose(k, f, st, t, hips, yaw)
+            target = self._swing_target(k, f, st, t, hips, yaw)
+            bx, bz, fy, lift, s = self._swing_pose(k, f, st, t, hips, yaw, target)
             if s >= 1.0:
                 return
             if s > 0.0:
                 sbend = self._swing_bend(f, s)
-                vx, vz = self._swing_velocity(k, f, st, t, hips, yaw)
+                vx, vz = self._swing_velocity(k, f, st, t, hips, yaw, target)
             f.x, f.z, f.yaw = bx, bz, fy
             slift = lift
         frac = p.run_land_frac if speed > p.run_speed_m_s else p.gait_land_frac
